@@ -1,0 +1,122 @@
+import pytest
+import torch
+from torch import nn
+
+from torchrl_pql import JacobianRegularizer
+
+
+def random_field(d=4, seed=0):
+    torch.manual_seed(seed)
+    net = nn.Sequential(nn.Linear(d + 2, 32), nn.GELU(), nn.Linear(32, 32), nn.Tanh(), nn.Linear(32, d))
+    cond = torch.randn(8, 2)
+    return net, (lambda x: net(torch.cat([cond.repeat(x.shape[0] // 8, 1), x], -1))), torch.randn(8, d)
+
+
+
+
+def per_sample_jacobian(net_fn, x):
+    rows = []
+    for i in range(x.shape[0]):
+        def single(xi, i=i):
+            full = x.clone()
+            full[i] = xi
+            return net_fn(full)[i]
+        rows.append(torch.autograd.functional.jacobian(single, x[i]))
+    return torch.stack(rows)  # [B, d, d]
+
+
+def assert_unbiased(reg, fn, x, exact, draws=2000):
+    """Mean of many independent estimates within 5 standard errors of the exact value."""
+    # Row b of repeat k is an independent estimate for sample b: one batched call.
+    samples = reg.penalty_per_sample(fn, x.repeat(draws, 1)).detach().view(draws, -1)
+    z = (samples.mean(0) - exact) / (samples.std(0) / draws**0.5 + 1e-12)
+    assert (z.abs() < 5).all(), z
+
+
+def naive_square(fn, x, probe):
+    z = torch.randn_like(x) if probe == "gaussian" else torch.randint(0, 2, x.shape).to(x) * 2 - 1
+    _, jz = torch.func.jvp(fn, (x,), (z,))
+    return (z * jz).sum(-1).detach().square()
+
+
+def test_exact_matches_autograd_jacobian():
+    _, fn, x = random_field()
+    jac = per_sample_jacobian(fn, x)
+    fro = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    div = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x)
+    torch.testing.assert_close(fro, jac.square().sum((-1, -2)))
+    torch.testing.assert_close(div, jac.diagonal(dim1=-2, dim2=-1).sum(-1).square())
+
+
+@pytest.mark.parametrize("probe", ["gaussian", "rademacher"])
+def test_hutchinson_frobenius_is_unbiased(probe):
+    _, fn, x = random_field()
+    exact = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x).detach()
+    torch.manual_seed(1)
+    est = JacobianRegularizer(num_probes=4000, probe=probe).penalty_per_sample(fn, x).detach()
+    torch.testing.assert_close(est, exact, rtol=0.08, atol=1e-4)
+    # A single probe is noisy per sample but unbiased on average over many draws.
+    torch.manual_seed(2)
+    assert_unbiased(JacobianRegularizer(num_probes=1, probe=probe), fn, x, exact)
+
+
+@pytest.mark.parametrize("probe", ["gaussian", "rademacher"])
+def test_hutchinson_divergence_is_unbiased(probe):
+    _, fn, x = random_field()
+    exact = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x).detach()
+    torch.manual_seed(3)
+    assert_unbiased(JacobianRegularizer(num_probes=2, probe=probe, penalty="divergence"), fn, x, exact)
+    # The naive single-probe square (z^T J z)^2 is biased upwards; the test detects it.
+    naive = JacobianRegularizer(num_probes=2, probe=probe, penalty="divergence")
+    naive.num_probes = 1
+    with pytest.raises(AssertionError):
+        naive_draws = naive_square(fn, x.repeat(2000, 1), probe).view(2000, -1)
+        z = (naive_draws.mean(0) - exact) / (naive_draws.std(0) / 2000**0.5 + 1e-12)
+        assert (z.abs() < 5).all()
+
+
+def test_value_is_the_forward_pass_and_penalty_is_differentiable():
+    net, fn, x = random_field()
+    for reg in [JacobianRegularizer(), JacobianRegularizer(num_probes=3), JacobianRegularizer(estimator="exact")]:
+        value, penalty = reg.value_and_penalty(fn, x)
+        torch.testing.assert_close(value, fn(x))
+        assert penalty.shape == (8,) and torch.isfinite(penalty).all()
+        net.zero_grad()
+        penalty.mean().backward()
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters() if p.ndim == 2)
+
+
+def test_linear_field_has_known_norm():
+    d = 3
+    a = torch.randn(d, d)
+    fn = lambda x: x @ a.T  # noqa: E731
+    x = torch.randn(5, d)
+    fro = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    torch.testing.assert_close(fro, a.square().sum().expand(5))
+    div = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x)
+    torch.testing.assert_close(div, a.trace().square().expand(5))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"weight": -0.1}, "weight"),
+        ({"num_probes": 0}, "num_probes"),
+        ({"num_probes": 1.5}, "num_probes"),
+        ({"estimator": "bogus"}, "estimator"),
+        ({"probe": "bogus"}, "probe"),
+        ({"penalty": "bogus"}, "penalty"),
+        ({"time": "bogus"}, "time"),
+        ({"penalty": "divergence", "num_probes": 1}, "num_probes >= 2"),
+    ],
+)
+def test_invalid_parameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        JacobianRegularizer(**kwargs)
+
+
+def test_wrong_shapes_are_named():
+    with pytest.raises(ValueError, match=r"\[B, d\]"):
+        JacobianRegularizer().penalty_per_sample(lambda x: x, torch.randn(3))
+    with pytest.raises(ValueError, match="fn must map"):
+        JacobianRegularizer().penalty_per_sample(lambda x: x[:, :1], torch.randn(3, 2))

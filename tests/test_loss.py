@@ -1,0 +1,240 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import FQLLoss, SoftUpdate
+
+from conftest import ACT, OBS, make_batch
+from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, VARIANTS, make_pql_networks
+
+
+def make_loss(networks, **kwargs):
+    loss = PQLLoss(*networks, **kwargs)
+    loss.make_value_estimator(gamma=0.99)
+    return loss
+
+
+def grads_of(module):
+    return {name: p.grad for name, p in module.named_parameters()}
+
+
+OWNERS = {
+    "loss_flow": "flow_policy_params",
+    "loss_pde": "flow_policy_params",
+    "loss_actor": "actor_network_params",
+    "loss_qvalue": "qvalue_network_params",
+}
+
+
+@pytest.mark.parametrize("time", ["uniform", "shared"])
+@pytest.mark.parametrize("key", list(OWNERS))
+def test_each_loss_reaches_only_its_network(networks, batch, key, time):
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(time=time))
+    out = loss(batch)
+    out[key].backward()
+    for name, param in loss.named_parameters():
+        own = name.startswith(OWNERS[key])
+        has_grad = param.grad is not None and param.grad.abs().sum() > 0
+        if own and param.ndim == 2:
+            assert has_grad, f"{key} gave no gradient to {name}"
+        if not own:
+            assert not has_grad, f"{key} leaked a gradient into {name}"
+
+
+def test_every_parameter_gets_a_gradient_targets_none(networks, batch):
+    loss = make_loss(networks)
+    out = loss(batch)
+    sum(out[k] for k in loss.out_keys).backward()
+    for name, param in loss.named_parameters():
+        assert param.grad is not None, name
+    for name, param in loss.target_qvalue_network_params.items(True, True):
+        assert param.grad is None and not param.requires_grad, name
+
+
+def test_outputs_and_diagnostics(networks, batch):
+    loss = make_loss(networks)
+    out = loss(batch.clone())
+    assert set(loss.out_keys) == {"loss_flow", "loss_pde", "loss_actor", "loss_qvalue"}
+    for key in ["loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq", "time_weight"]:
+        assert out[key].shape == () and torch.isfinite(out[key]), key
+    for key in ["jacobian_norm_sq", "time_weight", "distillation_loss", "q_loss", "target_value"]:
+        assert not out[key].requires_grad, key
+    torch.testing.assert_close(out["loss_pde"], 0.015 * out["jacobian_norm_sq"])
+
+
+def test_matches_fql_when_both_pieces_are_off(networks, batch):
+    fql = FQLLoss(*networks)
+    fql.make_value_estimator(gamma=0.99)
+    pql = make_loss(networks, time_sampler=None, jacobian_regularizer=None)
+    pql.load_state_dict(fql.state_dict())
+    torch.manual_seed(7)
+    expected = fql(batch.clone())
+    torch.manual_seed(7)
+    actual = pql(batch.clone())
+    assert set(actual.keys()) == set(expected.keys())
+    assert "loss_pde" not in pql.out_keys
+    for key in expected.keys():
+        assert torch.equal(actual[key], expected[key]), key
+
+
+def test_beta_time_changes_only_the_flow_term(networks, batch):
+    # Uniform Beta(1, 1) with no weighting is FQL's flow loss in distribution, not in draws;
+    # with weighting "none" and a seed, the actor and critic terms equal FQL's.
+    fql = make_loss(networks, time_sampler=None, jacobian_regularizer=None)
+    pql = make_loss(networks, time_sampler=BetaTimeSampler(1.0, weighting="none"), jacobian_regularizer=None)
+    pql.load_state_dict(fql.state_dict())
+    torch.manual_seed(1)
+    a = fql(batch.clone())
+    torch.manual_seed(1)
+    b = pql(batch.clone())
+    assert torch.equal(a["loss_flow"], b["loss_flow"])  # Beta(1, 1) draws with torch.rand
+    assert torch.equal(a["loss_qvalue"], b["loss_qvalue"])
+
+
+@pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
+def test_reductions(networks, batch, reduction):
+    loss = make_loss(networks, reduction=reduction)
+    out = loss(batch)
+    for key in loss.out_keys:
+        expected = batch.batch_size if reduction == "none" else torch.Size([])
+        assert out[key].shape == expected, key
+
+
+def test_reduction_consistency(networks, batch):
+    per_sample = make_loss(networks, reduction="none")
+    mean = make_loss(networks, reduction="mean")
+    mean.load_state_dict(per_sample.state_dict())
+    torch.manual_seed(0)
+    a = per_sample(batch.clone())
+    torch.manual_seed(0)
+    b = mean(batch.clone())
+    for key in per_sample.out_keys:
+        torch.testing.assert_close(a[key].mean(), b[key]), key
+
+
+def test_state_dict_round_trip(networks, batch):
+    loss = make_loss(networks)
+    other = make_loss(make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
+    other.load_state_dict(loss.state_dict())
+    torch.manual_seed(0)
+    a = loss(batch.clone())
+    torch.manual_seed(0)
+    b = other(batch.clone())
+    for key in loss.out_keys:
+        assert torch.equal(a[key], b[key])
+
+
+def test_reset_parameters(networks, batch):
+    loss = make_loss(networks)
+    before = loss.flow_policy_params.clone()
+    loss.reset_parameters_recursive()
+    assert not (before == loss.flow_policy_params).all()
+
+
+def test_set_keys(networks):
+    torch.manual_seed(0)
+    flow, actor, critics = make_pql_networks(OBS, ACT, hidden_sizes=[16], observation_key="obs", action_key="act")
+    loss = make_loss((flow, actor, critics))
+    loss.set_keys(action="act", reward="rew", done="fin", terminated="term", priority="prio")
+    td = make_batch().rename_key_("observation", "obs").rename_key_("action", "act")
+    td["next"].rename_key_("observation", "obs").rename_key_("reward", "rew").rename_key_("done", "fin")
+    td["next"].rename_key_("terminated", "term")
+    out = loss(td)
+    assert "prio" in td.keys()
+    assert torch.isfinite(out["loss_qvalue"])
+    assert loss.value_estimator.tensor_keys.reward == "rew"
+    assert set(loss.in_keys) == {"act", "obs", ("next", "obs"), ("next", "rew"), ("next", "fin"), ("next", "term")}
+    with pytest.raises(ValueError):
+        loss.set_keys(not_a_key="x")
+
+
+def test_call_without_tensordict(networks, batch):
+    loss = make_loss(networks)
+    kwargs = {"_".join(k) if isinstance(k, tuple) else k: batch.get(k) for k in loss.in_keys}
+    torch.manual_seed(0)
+    outputs = loss(**kwargs)
+    torch.manual_seed(0)
+    expected = loss(batch.clone())
+    assert len(outputs) == len(loss.out_keys)
+    for key, value in zip(loss.out_keys, outputs):
+        assert torch.equal(value, expected[key]), key
+
+
+def test_input_only_gains_keys(networks, batch):
+    loss = make_loss(networks)
+    before = batch.clone()
+    loss(batch)
+    for key in before.keys(True, True):
+        assert torch.equal(before[key], batch[key])
+    assert set(batch.keys(True, True)) - set(before.keys(True, True)) == {"td_error"}
+
+
+def test_soft_update_attaches_and_moves_targets(networks, batch):
+    loss = make_loss(networks)
+    updater = SoftUpdate(loss, tau=0.5)
+    target = loss.target_qvalue_network_params.clone()
+    optim = torch.optim.Adam(loss.parameters(), 1e-2)
+    out = loss(batch)
+    sum(out[k] for k in loss.out_keys).backward()
+    optim.step()
+    updater.step()
+    assert not (target == loss.target_qvalue_network_params).all()
+
+
+def test_vmap_and_loop_critics_agree(networks, batch):
+    loss = make_loss(networks)
+    td = batch.select("observation", "action")
+    vmapped = loss.qvalue_vmap(td, loss.qvalue_network_params)["state_action_value"]
+    looped = []
+    for i in range(2):
+        with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
+            looped.append(loss.qvalue_network(td.clone())["state_action_value"])
+    torch.testing.assert_close(vmapped, torch.stack(looped))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_variants(networks, batch, variant):
+    loss = PQLLoss.from_variant(variant, *networks)
+    loss.make_value_estimator(gamma=0.99)
+    spec = VARIANTS[variant]
+    assert (loss.time_sampler is not None) == spec["beta_time"]
+    assert (loss.jacobian_regularizer is None) == (spec["penalty"] is None)
+    if spec["penalty"] is not None:
+        assert loss.jacobian_regularizer.penalty == spec["penalty"]
+    out = loss(batch)
+    total = sum(out[k] for k in loss.out_keys)
+    assert torch.isfinite(total)
+    total.backward()
+
+
+def test_shared_and_uniform_time_both_give_gradients(networks, batch):
+    for time in ["uniform", "shared"]:
+        loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(weight=1.0, time=time))
+        loss(batch)["loss_pde"].backward()
+        # Weights only: the output bias does not enter the Jacobian.
+        grads = [p.grad for p in loss.flow_policy_params.values(True, True) if p.ndim == 2]
+        assert all(g is not None and torch.isfinite(g).all() for g in grads)
+        assert sum(g.abs().sum() for g in grads) > 0
+
+
+def test_errors_name_the_fault(networks, batch):
+    loss = make_loss(networks)
+    with pytest.raises(KeyError, match="'next', 'reward'"):
+        loss(batch.exclude(("next", "reward")))
+    bad = batch.clone()
+    bad["action"] = torch.zeros(batch.shape[0], ACT + 1)
+    with pytest.raises(ValueError, match="action.*4 coordinates.*expects 3"):
+        loss(bad)
+    with pytest.raises(ValueError, match="unknown variant 'bogus'"):
+        PQLLoss.from_variant("bogus", *networks)
+    with pytest.raises(ValueError, match="reduction"):
+        PQLLoss(*networks, reduction="avg")
+    with pytest.raises(TypeError, match="time_sampler"):
+        PQLLoss(*networks, time_sampler="beta")
+
+
+def test_batch_dims_beyond_one(networks):
+    loss = make_loss(networks, reduction="none", jacobian_regularizer=JacobianRegularizer(time="shared"))
+    td = make_batch(batch=12).reshape(3, 4)
+    out = loss(td)
+    for key in loss.out_keys:
+        assert out[key].shape == (3, 4), key

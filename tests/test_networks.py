@@ -1,0 +1,34 @@
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_pql import make_pql_networks
+
+
+def test_paper_defaults():
+    flow, actor, critics = make_pql_networks(28, 5)
+    assert len(critics) == 2
+    assert flow.module.num_steps == 10
+    linears = [m for m in flow.module.velocity_network if isinstance(m, nn.Linear)]
+    assert [m.out_features for m in linears] == [512, 512, 512, 512, 5]
+    assert linears[0].in_features == 28 + 5 + 1
+    assert any(isinstance(m, nn.GELU) for m in flow.module.velocity_network)
+    critic_layers = list(critics[0].module.network)
+    # LayerNorm follows the activation of every hidden layer.
+    assert [type(m) for m in critic_layers[:3]] == [nn.Linear, nn.GELU, nn.LayerNorm]
+    assert sum(isinstance(m, nn.LayerNorm) for m in critic_layers) == 4
+    assert not any(isinstance(m, nn.LayerNorm) for m in actor.module.network)
+    # Glorot-uniform kernels, zero biases, independently initialised critics.
+    bound = (6 / (34 + 512)) ** 0.5
+    assert linears[0].weight.abs().max() <= bound and (linears[0].bias == 0).all()
+    assert not torch.equal(critics[0].module.network[0].weight, critics[1].module.network[0].weight)
+
+
+def test_modules_run_on_tensordicts():
+    flow, actor, critics = make_pql_networks(4, 2, hidden_sizes=[8])
+    td = TensorDict(observation=torch.randn(3, 4), batch_size=[3])
+    assert flow(td.clone())["action"].shape == (3, 2)
+    action = actor(td.clone())["action"]
+    assert action.shape == (3, 2) and action.abs().max() <= 1
+    td["action"] = action
+    assert critics[1](td)["state_action_value"].shape == (3, 1)

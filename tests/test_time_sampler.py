@@ -1,0 +1,87 @@
+import math
+
+import pytest
+import torch
+from scipy import stats
+from tensordict import TensorDict
+
+from torchrl_pql import BetaTimeSampler
+
+
+@pytest.mark.parametrize("alpha,beta", [(3.0, None), (2.0, 5.0), (0.5, 0.5), (1.0, 1.0)])
+def test_samples_follow_beta(alpha, beta):
+    torch.manual_seed(0)
+    sampler = BetaTimeSampler(alpha, beta)
+    time, weight = sampler.sample((20000,))
+    assert time.shape == weight.shape == (20000,)
+    assert ((time > 0) & (time < 1)).all()
+    b = alpha if beta is None else beta
+    result = stats.kstest(time.double().numpy(), stats.beta(alpha, b).cdf)
+    assert result.pvalue > 1e-3
+    # A wrong distribution is rejected by the same test.
+    assert stats.kstest(time.double().numpy(), stats.beta(alpha + 1, b).cdf).pvalue < 1e-6
+
+
+def test_paper_weight_formula_and_bounds():
+    sampler = BetaTimeSampler(3.0)
+    time = torch.linspace(0.01, 0.99, 99, dtype=torch.float64)
+    pdf = torch.from_numpy(stats.beta(3, 3).pdf(time.numpy()))
+    torch.testing.assert_close(sampler.weight(time), time / (1 - time) * pdf)
+    torch.testing.assert_close(sampler.weight(time), 30 * time**3 * (1 - time))
+    torch.manual_seed(0)
+    _, weight = sampler.sample((200000,), dtype=torch.float64)
+    assert weight.max() <= 3.2 + 1e-6
+    assert abs(weight.mean().item() - 15 / 8.4) < 0.02  # E[30 t^3 (1-t)] = 1.786 under Beta(3, 3)
+
+
+def test_importance_and_none_weights():
+    time = torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64)
+    pdf = torch.from_numpy(stats.beta(2, 4).pdf(time.numpy()))
+    torch.testing.assert_close(BetaTimeSampler(2.0, 4.0, "importance").weight(time), 1 / pdf)
+    assert torch.equal(BetaTimeSampler(2.0, weighting="none").weight(time), torch.ones(3, dtype=torch.float64))
+    # Importance weights make the Beta-sampled mean an unbiased uniform-time mean.
+    torch.manual_seed(0)
+    t, w = BetaTimeSampler(2.0, 2.0, "importance").sample((400000,), dtype=torch.float64)
+    assert abs((w * t**2).mean().item() - 1 / 3) < 0.01
+
+
+def test_uniform_sampler_is_uniform():
+    torch.manual_seed(0)
+    time, weight = BetaTimeSampler(1.0, 1.0, "none").sample((10000,))
+    assert stats.kstest(time.numpy(), "uniform").pvalue > 1e-3
+    assert torch.equal(weight, torch.ones(10000))
+    # Uniform Beta(1, 1) "paper" weight is t / (1 - t).
+    t = torch.tensor([0.25, 0.5])
+    torch.testing.assert_close(BetaTimeSampler(1.0).weight(t), t / (1 - t))
+
+
+def test_seeded_and_dtype_device():
+    sampler = BetaTimeSampler(3.0)
+    torch.manual_seed(3)
+    a = sampler.sample((5, 1), dtype=torch.float64)
+    torch.manual_seed(3)
+    b = sampler.sample((5, 1), dtype=torch.float64)
+    assert torch.equal(a[0], b[0]) and a[0].dtype == torch.float64 and a[0].shape == (5, 1)
+
+
+def test_tensordict_interface():
+    sampler = BetaTimeSampler(3.0, time_key="t", weight_key=("w", "x"))
+    td = sampler(TensorDict(batch_size=[4, 2]))
+    assert td["t"].shape == (4, 2, 1) and td["w", "x"].shape == (4, 2, 1)
+    torch.testing.assert_close(td["w", "x"], sampler.weight(td["t"]))
+    assert sampler.out_keys == ["t", ("w", "x")]
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"alpha": 0.0}, "alpha"),
+        ({"alpha": -1.0}, "alpha"),
+        ({"alpha": 3.0, "beta": 0.0}, "beta"),
+        ({"alpha": math.nan}, "alpha"),
+        ({"weighting": "bogus"}, "weighting"),
+    ],
+)
+def test_invalid_parameters(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        BetaTimeSampler(**kwargs)

@@ -1,0 +1,78 @@
+"""PQLLoss inside TorchRL's own machinery: replay buffers, FQLTrainer, Hydra configs."""
+import torch
+from hydra import compose, initialize
+from hydra.utils import instantiate
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.objectives import SoftUpdate
+from torchrl.trainers.algorithms import FQLTrainer
+
+from conftest import ACT, OBS, make_batch
+from torchrl_pql import PQLLoss, make_pql_networks
+from torchrl_pql.configs import PQLLossConfig, make_pql_loss
+
+
+def make_buffer(n=256):
+    buffer = ReplayBuffer(storage=LazyTensorStorage(n), batch_size=32)
+    buffer.extend(make_batch(batch=n))
+    return buffer
+
+
+def test_plain_torchrl_loop():
+    torch.manual_seed(0)
+    loss = PQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    optim = torch.optim.Adam(loss.parameters(), 3e-4)
+    buffer = make_buffer()
+    first = None
+    for _ in range(20):
+        out = loss(buffer.sample())
+        total = sum(out[k] for k in loss.out_keys)
+        assert torch.isfinite(total)
+        optim.zero_grad()
+        total.backward()
+        optim.step()
+        updater.step()
+        first = first if first is not None else out["loss_flow"].item()
+    assert out["loss_flow"].item() < first * 1.5
+
+
+def test_fql_trainer_runs_pql_unchanged():
+    torch.manual_seed(0)
+    loss = PQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
+    loss.make_value_estimator(gamma=0.99)
+    flow_before = loss.flow_policy_params.clone()
+    trainer = FQLTrainer(
+        loss_module=loss,
+        optimizer=torch.optim.Adam(loss.parameters(), 1e-3),
+        replay_buffer=make_buffer(),
+        target_net_updater=SoftUpdate(loss, tau=0.005),
+        offline_steps=5,
+        batch_size=32,
+    )
+    trainer.train()
+    assert trainer.completed_steps == 5
+    assert "loss_pde" in trainer.metrics.keys()
+    assert all(torch.isfinite(v).all() for v in trainer.metrics.values())
+    assert not (flow_before == loss.flow_policy_params).all()
+
+
+def test_hydra_config_is_registered():
+    with initialize(version_base=None, config_path=None):
+        cfg = compose(overrides=["+loss=pql", "loss.variant=divergence", "loss.jacobian_weight=0.02", "loss.gamma=0.9"])
+    assert cfg.loss.variant == "divergence"
+    flow, actor, critics = make_pql_networks(OBS, ACT, hidden_sizes=[16])
+    loss = instantiate(cfg.loss, flow_policy=flow, actor_network=actor, qvalue_network=critics)
+    assert isinstance(loss, PQLLoss)
+    assert loss.jacobian_regularizer.penalty == "divergence" and loss.jacobian_regularizer.weight == 0.02
+    assert loss.value_estimator.gamma == 0.9
+    assert torch.isfinite(loss(make_batch())["loss_pde"])
+
+
+def test_config_defaults_are_the_papers():
+    cfg = PQLLossConfig()
+    assert (cfg.variant, cfg.jacobian_weight, cfg.beta_alpha, cfg.weighting) == ("pql", 0.015, 3.0, "paper")
+    flow, actor, critics = make_pql_networks(OBS, ACT, hidden_sizes=[8])
+    loss = make_pql_loss(flow_policy=flow, actor_network=actor, qvalue_network=critics)
+    assert loss.time_sampler.alpha == 3.0 and loss.time_sampler.weighting == "paper"
+    assert loss.jacobian_regularizer.weight == 0.015 and loss.jacobian_regularizer.time == "uniform"

@@ -1,0 +1,193 @@
+"""Regenerates OGBench manipulation "play" datasets by OGBench's published procedure.
+
+The procedure (OGBench's ``generate_manipspace`` script, which the ``ogbench``
+package does not ship) is rebuilt here on the package's own environments and
+scripted plan oracles:
+
+- ``gymnasium.make(env, terminate_at_goal=False, mode="data_collection",
+  max_episode_steps=1001)``;
+- plan oracles with ``noise=0.1, noise_smoothing=0.5``, picked by
+  ``info["privileged/target_task"]``; actions clipped to [-1, 1];
+- when the oracle is done, ``set_new_target(p_stack=...)`` gives the next task
+  (``p_stack`` 0 for cube-single, U(0, 0.25) per episode for cube-double, 0.5
+  otherwise);
+- per step: observation, action, terminal (episode end), ``prev_qpos``,
+  ``prev_qvel`` and ``prev_button_states`` (scene, puzzle);
+- scene only: an episode whose block leaves the table region is redone;
+- ``N`` training and ``N // 10`` validation episodes, saved with
+  ``np.savez_compressed`` (float32; terminals bool; button states int64).
+
+Each episode is seeded from ``(seed, episode index)`` alone, so a file depends
+on the seed and the episode count but not on the number of processes.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pathlib
+from collections import defaultdict
+
+import numpy as np
+
+ENVS = ("cube-single", "cube-double", "scene", "puzzle-3x3", "puzzle-4x4")
+MAX_EPISODE_STEPS = 1001
+DEFAULT_EPISODES = 1000
+
+_worker_env = None
+_worker_oracles = None
+
+
+def dataset_filename(env: str, episodes: int = DEFAULT_EPISODES) -> str:
+    """OGBench's file name for the official size; the size is appended otherwise."""
+    stem = f"{env}-play-v0"
+    if episodes != DEFAULT_EPISODES:
+        stem = f"{env}-play-{episodes}ep-v0"
+    return f"{stem}.npz"
+
+
+def _check_env(env: str) -> None:
+    if env not in ENVS:
+        raise ValueError(f"generate: unknown environment {env!r}; choose one of {list(ENVS)}")
+
+
+def _make_env_and_oracles(env_name: str):
+    import gymnasium
+    import ogbench  # noqa: F401  (registers the environments)
+    from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
+    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
+    from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
+    from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+
+    env = gymnasium.make(
+        f"{env_name}-v0", terminate_at_goal=False, mode="data_collection", max_episode_steps=MAX_EPISODE_STEPS
+    )
+    kw = dict(env=env, noise=0.1, noise_smoothing=0.5)
+    if env_name.startswith("cube"):
+        oracles = {"cube": CubePlanOracle(**kw)}
+    elif env_name == "scene":
+        oracles = {
+            "cube": CubePlanOracle(**kw),
+            "button": ButtonPlanOracle(**kw),
+            "drawer": DrawerPlanOracle(**kw),
+            "window": WindowPlanOracle(**kw),
+        }
+    else:
+        oracles = {"button": ButtonPlanOracle(gripper_always_closed=True, **kw)}
+    return env, oracles
+
+
+def _init_worker(env_name: str) -> None:
+    global _worker_env, _worker_oracles
+    _worker_env, _worker_oracles = _make_env_and_oracles(env_name)
+
+
+def _scene_is_healthy(qpos: np.ndarray) -> bool:
+    block = qpos[:, 14:17]
+    if (block[:, 1] >= 0.29).any():
+        return False
+    off_left = (block[:, 1] <= -0.3) & ((block[:, 2] < 0.06) | (block[:, 2] > 0.08))
+    return not off_left.any()
+
+
+def _episode(args: tuple[str, int, int]) -> dict[str, np.ndarray]:
+    env_name, seed, index = args
+    env, oracles = _worker_env, _worker_oracles
+    # The oracles' plan noise uses NumPy's global generator; the env its own.
+    seed_seq = np.random.SeedSequence([seed, index])
+    np.random.seed(seed_seq.generate_state(1)[0])
+    env_seed = int(seed_seq.generate_state(2)[1])
+    first = True
+    while True:
+        ob, info = env.reset(seed=env_seed) if first else env.reset()
+        first = False
+        if env_name == "cube-single":
+            p_stack = 0.0
+        elif env_name == "cube-double":
+            p_stack = np.random.uniform(0.0, 0.25)
+        else:
+            p_stack = 0.5
+        agent = oracles[info["privileged/target_task"]]
+        agent.reset(ob, info)
+        episode = defaultdict(list)
+        done = False
+        while not done:
+            action = np.clip(np.asarray(agent.select_action(ob, info)), -1, 1)
+            next_ob, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            if agent.done:
+                agent_ob, agent_info = env.unwrapped.set_new_target(p_stack=p_stack)
+                agent = oracles[agent_info["privileged/target_task"]]
+                agent.reset(agent_ob, agent_info)
+            episode["observations"].append(ob)
+            episode["actions"].append(action)
+            episode["terminals"].append(done)
+            episode["qpos"].append(info["prev_qpos"])
+            episode["qvel"].append(info["prev_qvel"])
+            if "prev_button_states" in info:
+                episode["button_states"].append(info["prev_button_states"])
+            ob = next_ob
+        arrays = {k: np.asarray(v) for k, v in episode.items()}
+        if env_name != "scene" or _scene_is_healthy(arrays["qpos"]):
+            return arrays
+
+
+def _stack(episodes: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    dtypes = {"terminals": bool, "button_states": np.int64}
+    return {
+        key: np.concatenate([ep[key] for ep in episodes]).astype(dtypes.get(key, np.float32))
+        for key in episodes[0]
+    }
+
+
+def _save_atomic(path: pathlib.Path, data: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **data)
+    os.replace(tmp, path)
+
+
+def generate_dataset(
+    env: str,
+    out_dir: str | os.PathLike,
+    *,
+    episodes: int = DEFAULT_EPISODES,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> pathlib.Path:
+    """Generates ``episodes`` training and ``episodes // 10`` validation episodes.
+
+    Returns the training file's path (the validation file sits beside it with
+    ``-val.npz``). An existing file is kept unless ``overwrite``.
+    """
+    _check_env(env)
+    if episodes < 1:
+        raise ValueError(f"generate: episodes must be >= 1, got {episodes}")
+    out_dir = pathlib.Path(out_dir).expanduser()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    train_path = out_dir / dataset_filename(env, episodes)
+    val_path = train_path.with_name(train_path.name.replace(".npz", "-val.npz"))
+    if train_path.exists() and val_path.exists() and not overwrite:
+        return train_path
+    num_val = max(episodes // 10, 1)
+    total = episodes + num_val
+    workers = min(workers or os.cpu_count() or 1, total)
+    tasks = [(env, seed, i) for i in range(total)]
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, desc=f"generate {env}", unit="ep", disable=not progress)
+    results = []
+    if workers == 1:
+        _init_worker(env)
+        for task in tasks:
+            results.append(_episode(task))
+            bar.update()
+    else:
+        with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(env,)) as pool:
+            for result in pool.imap(_episode, tasks):
+                results.append(result)
+                bar.update()
+    bar.close()
+    _save_atomic(val_path, _stack(results[episodes:]))
+    _save_atomic(train_path, _stack(results[:episodes]))
+    return train_path

@@ -1,0 +1,145 @@
+"""The Jacobian (continuity) regularizer of PQL (paper eq. 7 and 9)."""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import nn
+from torch.func import jvp, vmap
+
+ESTIMATORS = ("hutchinson", "exact")
+PROBES = ("gaussian", "rademacher")
+PENALTIES = ("frobenius", "divergence")
+TIMES = ("uniform", "shared")
+
+
+class JacobianRegularizer(nn.Module):
+    """Penalises the action-Jacobian of the flow velocity field.
+
+    PQL adds ``lambda * E ||d u(s, a_t, t) / d a_t||_F^2`` to the flow loss
+    (eq. 7). The squared Frobenius norm is estimated without forming the
+    Jacobian by Hutchinson's identity ``||J||_F^2 = E_z ||J z||^2`` (eq. 9),
+    ``J z`` being one forward-mode JVP (:func:`torch.func.jvp`) per probe ``z``.
+    ``lambda`` is applied once (eq. 7 already contains it; Algorithm 1 line 12
+    multiplies again, which we read as a typo).
+
+    Args:
+        weight (float, optional): ``lambda``. Defaults to 0.015 (the paper's
+            best range is 0.01-0.02; 1.0 is reported harmful).
+        num_probes (int, optional): Hutchinson probes per sample. Defaults to 1.
+        estimator (str, optional): ``"hutchinson"`` (unbiased, ``num_probes``
+            JVPs) or ``"exact"`` (one JVP per action coordinate: the full
+            Jacobian, for tests and small action spaces). Defaults to
+            ``"hutchinson"``.
+        probe (str, optional): ``"gaussian"`` (the paper) or ``"rademacher"``
+            (lower variance). Defaults to ``"gaussian"``.
+        penalty (str, optional): ``"frobenius"`` for ``||J||_F^2`` or
+            ``"divergence"`` for ``(tr J)^2``, the "PQL with Div" ablation.
+            The Hutchinson estimate of ``(tr J)^2`` is the unbiased product of
+            two independent probes' ``z^T J z``, averaged over all pairs, so it
+            needs ``num_probes >= 2``. Defaults to ``"frobenius"``.
+        time (str, optional): where the penalty is evaluated. ``"uniform"``
+            draws its own ``t ~ U(0, 1)`` and interpolant (section 4.2: the
+            regularizer "benefits from uniform sampling across the entire
+            trajectory"); ``"shared"`` reuses the flow loss's Beta-sampled
+            interpolant (Algorithm 1) and fuses the JVP with the flow loss's
+            forward pass. Defaults to ``"uniform"``.
+
+    The velocity function handed to :meth:`penalty_per_sample` must act on each
+    row of its batch independently (no batch norm), as an MLP does.
+    """
+
+    def __init__(
+        self,
+        weight: float = 0.015,
+        num_probes: int = 1,
+        estimator: str = "hutchinson",
+        probe: str = "gaussian",
+        penalty: str = "frobenius",
+        time: str = "uniform",
+    ) -> None:
+        super().__init__()
+        if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"JacobianRegularizer: weight must be a finite number >= 0, got {weight!r}")
+        if isinstance(num_probes, bool) or not isinstance(num_probes, int) or num_probes < 1:
+            raise ValueError(f"JacobianRegularizer: num_probes must be an integer >= 1, got {num_probes!r}")
+        for name, value, allowed in (
+            ("estimator", estimator, ESTIMATORS),
+            ("probe", probe, PROBES),
+            ("penalty", penalty, PENALTIES),
+            ("time", time, TIMES),
+        ):
+            if value not in allowed:
+                raise ValueError(f"JacobianRegularizer: {name} must be one of {allowed}, got {value!r}")
+        if penalty == "divergence" and estimator == "hutchinson" and num_probes < 2:
+            raise ValueError(
+                "JacobianRegularizer: the unbiased Hutchinson estimate of the squared "
+                f"divergence needs num_probes >= 2, got {num_probes}"
+            )
+        self.weight = float(weight)
+        self.num_probes = num_probes
+        self.estimator = estimator
+        self.probe = probe
+        self.penalty = penalty
+        self.time = time
+
+    def _probes(self, x: torch.Tensor) -> torch.Tensor:
+        shape = (self.num_probes, *x.shape)
+        if self.probe == "gaussian":
+            return torch.randn(shape, device=x.device, dtype=x.dtype)
+        return torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1)
+
+    def value_and_penalty(
+        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns ``fn(x)`` and the per-sample penalty from the same forward pass.
+
+        Args:
+            fn: maps a batch ``[B, d]`` to ``[B, d]``, row by row.
+            x: the point ``[B, d]`` where the Jacobian is taken.
+
+        Returns:
+            ``(fn(x), penalty)`` with ``penalty`` of shape ``[B]``, an estimate
+            of ``||d fn / d x||_F^2`` (or ``(tr d fn / d x)^2``), differentiable
+            with respect to the parameters inside ``fn``.
+        """
+        if x.ndim != 2:
+            raise ValueError(f"JacobianRegularizer: expected x of shape [B, d], got {tuple(x.shape)}")
+        if self.estimator == "exact":
+            eye = torch.eye(x.shape[-1], device=x.device, dtype=x.dtype)
+            tangents = eye.unsqueeze(1).expand(-1, *x.shape)  # [d, B, d]: e_k per row
+        else:
+            tangents = self._probes(x)
+        if tangents.shape[0] == 1:
+            value, jz = jvp(fn, (x,), (tangents[0],))
+            jz = jz.unsqueeze(0)
+        else:
+            # The primal is computed once; only the tangents are batched.
+            value, jz = vmap(lambda z: jvp(fn, (x,), (z,)), out_dims=(None, 0))(tangents)
+        if value.shape != x.shape:
+            raise ValueError(
+                f"JacobianRegularizer: fn must map [B, d] to [B, d], got {tuple(x.shape)} -> {tuple(value.shape)}"
+            )
+        if self.penalty == "frobenius":
+            # Exact: sum of squared columns; Hutchinson: mean of ||J z||^2.
+            sq = jz.square().sum(-1)
+            return value, sq.sum(0) if self.estimator == "exact" else sq.mean(0)
+        if self.estimator == "exact":
+            return value, torch.einsum("kbk->b", jz).square()
+        quad = (tangents * jz).sum(-1)  # [P, B]: z^T J z, each unbiased for tr J
+        total = quad.sum(0)
+        pairs = self.num_probes * (self.num_probes - 1)
+        return value, (total.square() - quad.square().sum(0)) / pairs
+
+    def penalty_per_sample(
+        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+    ) -> torch.Tensor:
+        """Per-sample estimate ``[B]`` of ``||d fn / d x||_F^2`` (or ``(tr J)^2``)."""
+        return self.value_and_penalty(fn, x)[1]
+
+    def extra_repr(self) -> str:
+        return (
+            f"weight={self.weight}, num_probes={self.num_probes}, estimator={self.estimator!r}, "
+            f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}"
+        )

@@ -1,0 +1,285 @@
+"""PQLLoss: FQL with a Beta-weighted, Jacobian-regularized flow loss."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import dispatch, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import unravel_key
+from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+from torchrl.objectives import FQLLoss
+
+from torchrl_pql.jacobian import JacobianRegularizer
+from torchrl_pql.time_sampler import BetaTimeSampler
+
+_DEFAULT = object()
+
+# The paper's ablations (Tables 4-6, Fig. 1 and 4): which PQL pieces each one keeps.
+VARIANTS: dict[str, dict] = {
+    "pql": {"beta_time": True, "penalty": "frobenius"},
+    "no_pde": {"beta_time": True, "penalty": None},  # PQL-PDE
+    "uniform_time": {"beta_time": False, "penalty": "frobenius"},  # PQL-Beta
+    "divergence": {"beta_time": True, "penalty": "divergence"},  # PQL with Div
+    "fql": {"beta_time": False, "penalty": None},
+}
+
+
+class PQLLoss(FQLLoss):
+    """PDE-regularized Q-learning (PQL).
+
+    Implements "Continuity-Regularized Flow Matching for Offline Reinforcement
+    Learning" (sections 4.1-4.2, Algorithm 1) on top of torchrl's
+    :class:`~torchrl.objectives.FQLLoss`. The actor and critic losses are FQL's;
+    the behaviour-cloning flow loss becomes
+
+    ``E_{t ~ Beta(a, a)} [w_t ||u(s, a_t, t) - (a - x0)||^2]``  (eq. 11)
+    ``+ lambda E ||d u(s, a_t, t) / d a_t||_F^2``  (eq. 7, Hutchinson eq. 9)
+
+    with ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``. The squared velocity
+    error is averaged over action coordinates, as in FQL; the Jacobian norm is
+    the plain squared Frobenius norm (a sum over its entries). The first term
+    is ``loss_flow``, the second ``loss_pde``: both send gradients only into the
+    velocity field, and trainers that sum the ``loss_*`` keys pick up both.
+
+    Args:
+        flow_policy (FlowMatchingPolicy or TensorDictSequential): behaviour flow
+            policy (see :class:`~torchrl.objectives.FQLLoss`).
+        actor_network (OneStepPolicy or TensorDictSequential): one-step policy.
+        qvalue_network (TensorDictModule or list): critic(s).
+
+    Keyword Args:
+        num_qvalue_nets (int, optional): number of critics. Defaults to 2.
+        alpha (float, optional): distillation weight. Defaults to 10.
+        q_aggregation (str, optional): ``"mean"`` or ``"min"`` over target
+            critics. Defaults to ``"mean"``.
+        normalize_q_loss (bool, optional): divide the actor's Q loss by the
+            detached mean ``|Q|``. Defaults to False.
+        reduction (str, optional): ``"none"``, ``"mean"`` or ``"sum"``.
+            Defaults to ``"mean"``.
+        time_sampler (BetaTimeSampler or None, optional): flow-time sampler and
+            weight. Defaults to ``BetaTimeSampler(3.0)`` (paper weighting);
+            ``None`` is FQL's uniform time with no weight.
+        jacobian_regularizer (JacobianRegularizer or None, optional): the
+            continuity penalty. Defaults to ``JacobianRegularizer()``
+            (lambda = 0.015, one Gaussian probe, uniform time); ``None`` drops
+            the penalty and the ``loss_pde`` key.
+
+    With ``time_sampler=None`` and ``jacobian_regularizer=None`` the outputs are
+    exactly :class:`~torchrl.objectives.FQLLoss`'s for the same modules, batch
+    and torch seed.
+
+    Outputs: ``loss_flow``, ``loss_pde``, ``loss_actor``, ``loss_qvalue`` and the
+    detached diagnostics ``jacobian_norm_sq`` (mean penalty estimate before
+    ``lambda``), ``time_weight`` (mean BC weight), FQL's ``distillation_loss``,
+    ``q_loss`` and ``target_value``.
+    """
+
+    def __init__(
+        self,
+        flow_policy: FlowMatchingPolicy | TensorDictSequential,
+        actor_network: OneStepPolicy | TensorDictSequential,
+        qvalue_network,
+        *,
+        num_qvalue_nets: int = 2,
+        alpha: float = 10.0,
+        q_aggregation: str = "mean",
+        normalize_q_loss: bool = False,
+        reduction: str = "mean",
+        time_sampler: BetaTimeSampler | None = _DEFAULT,
+        jacobian_regularizer: JacobianRegularizer | None = _DEFAULT,
+    ) -> None:
+        if reduction not in ("none", "mean", "sum"):
+            raise ValueError(f"PQLLoss: reduction must be 'none', 'mean' or 'sum', got {reduction!r}")
+        if num_qvalue_nets < 1:
+            raise ValueError(f"PQLLoss: num_qvalue_nets must be >= 1, got {num_qvalue_nets}")
+        if time_sampler is _DEFAULT:
+            time_sampler = BetaTimeSampler(3.0)
+        if jacobian_regularizer is _DEFAULT:
+            jacobian_regularizer = JacobianRegularizer()
+        if time_sampler is not None and not isinstance(time_sampler, BetaTimeSampler):
+            raise TypeError(f"PQLLoss: time_sampler must be a BetaTimeSampler or None, got {type(time_sampler)}")
+        if jacobian_regularizer is not None and not isinstance(jacobian_regularizer, JacobianRegularizer):
+            raise TypeError(
+                f"PQLLoss: jacobian_regularizer must be a JacobianRegularizer or None, got {type(jacobian_regularizer)}"
+            )
+        super().__init__(
+            flow_policy,
+            actor_network,
+            qvalue_network,
+            num_qvalue_nets=num_qvalue_nets,
+            alpha=alpha,
+            q_aggregation=q_aggregation,
+            normalize_q_loss=normalize_q_loss,
+            reduction=reduction,
+        )
+        self.time_sampler = time_sampler
+        self.jacobian_regularizer = jacobian_regularizer
+        self.action_dim = _last_module(flow_policy).module.action_dim
+        self.out_keys = [
+            "loss_flow",
+            *(["loss_pde"] if jacobian_regularizer is not None else []),
+            "loss_actor",
+            "loss_qvalue",
+        ]
+
+    @classmethod
+    def from_variant(
+        cls,
+        variant: str,
+        flow_policy,
+        actor_network,
+        qvalue_network,
+        *,
+        jacobian_weight: float = 0.015,
+        num_probes: int | None = None,
+        estimator: str = "hutchinson",
+        probe: str = "gaussian",
+        regularizer_time: str = "uniform",
+        beta_alpha: float = 3.0,
+        beta_beta: float | None = None,
+        weighting: str = "paper",
+        **kwargs,
+    ) -> PQLLoss:
+        """Builds one of the paper's variants: ``"pql"``, ``"no_pde"`` (PQL-PDE),
+        ``"uniform_time"`` (PQL-Beta), ``"divergence"`` (PQL with Div) or ``"fql"``.
+
+        ``num_probes=None`` means 1 probe, or 2 for ``"divergence"`` (the least
+        its unbiased estimate needs). Other keyword arguments go to the
+        constructor.
+        """
+        if variant not in VARIANTS:
+            raise ValueError(f"PQLLoss: unknown variant {variant!r}; choose one of {sorted(VARIANTS)}")
+        spec = VARIANTS[variant]
+        sampler = BetaTimeSampler(beta_alpha, beta_beta, weighting) if spec["beta_time"] else None
+        regularizer = None
+        if spec["penalty"] is not None:
+            if num_probes is None:
+                num_probes = 2 if spec["penalty"] == "divergence" else 1
+            regularizer = JacobianRegularizer(
+                jacobian_weight,
+                num_probes=num_probes,
+                estimator=estimator,
+                probe=probe,
+                penalty=spec["penalty"],
+                time=regularizer_time,
+            )
+        return cls(
+            flow_policy,
+            actor_network,
+            qvalue_network,
+            time_sampler=sampler,
+            jacobian_regularizer=regularizer,
+            **kwargs,
+        )
+
+    def _velocity_fn(self, flow_td: TensorDictBase, shape: torch.Size):
+        """The velocity field as a function of the (flattened) noisy action alone."""
+
+        def velocity(action: torch.Tensor) -> torch.Tensor:
+            td = flow_td.clone(False)
+            td.set(self.noise_key, action.reshape(shape))
+            return self.flow_velocity(td).get(self.output_key).reshape(-1, shape[-1])
+
+        return velocity
+
+    def flow_loss(self, tensordict: TensorDictBase):
+        """The Beta-weighted flow loss (eq. 11) and the Jacobian penalty (eq. 7, 9).
+
+        Returns:
+            ``(loss_flow, loss_pde, metadata)``; ``loss_pde`` is ``None`` without
+            a regularizer. ``loss_pde`` already carries the weight ``lambda``.
+        """
+        action = tensordict.get(self.tensor_keys.action)
+        noise = torch.randn_like(action)
+        if self.time_sampler is None:
+            time, weight = torch.rand_like(action[..., :1]), None
+        else:
+            time, weight = self.time_sampler.sample(action[..., :1].shape, device=action.device, dtype=action.dtype)
+        interpolant = (1 - time) * noise + time * action
+        flow_td = tensordict.select(*self.flow_velocity.in_keys, strict=False)
+        flow_td.set(self.time_key, time)
+        regularizer = self.jacobian_regularizer
+        batch_shape = action.shape[:-1]
+        penalty = None
+        with self.flow_policy_params.to_module(self.flow_policy):
+            velocity_fn = self._velocity_fn(flow_td, action.shape)
+            flat = interpolant.reshape(-1, action.shape[-1])
+            if regularizer is not None and regularizer.time == "shared":
+                velocity, penalty = regularizer.value_and_penalty(velocity_fn, flat)
+            else:
+                velocity = velocity_fn(flat)
+            if regularizer is not None and regularizer.time == "uniform":
+                pde_noise = torch.randn_like(action)
+                pde_time = torch.rand_like(action[..., :1])
+                pde_td = flow_td.clone(False)
+                pde_td.set(self.time_key, pde_time)
+                pde_point = ((1 - pde_time) * pde_noise + pde_time * action).reshape(-1, action.shape[-1])
+                penalty = regularizer.penalty_per_sample(self._velocity_fn(pde_td, action.shape), pde_point)
+        velocity = velocity.reshape(action.shape)
+        error = (velocity - (action - noise)).square().mean(-1)
+        metadata = {}
+        if weight is not None:
+            weight = weight.squeeze(-1)
+            error = weight * error
+            metadata["time_weight"] = weight.detach().mean()
+        loss_flow = self.reduce_loss(error, tensordict)
+        loss_pde = None
+        if penalty is not None:
+            penalty = penalty.reshape(batch_shape)
+            metadata["jacobian_norm_sq"] = penalty.detach().mean()
+            loss_pde = regularizer.weight * self.reduce_loss(penalty, tensordict)
+        return loss_flow, loss_pde, metadata
+
+    def _check_input(self, tensordict: TensorDictBase) -> None:
+        keys = set(tensordict.keys(include_nested=True, leaves_only=True))
+        missing = [key for key in self.in_keys if unravel_key(key) not in keys]
+        if missing:
+            raise MissingKeyError(
+                f"PQLLoss: the input TensorDict lacks the key(s) {missing}; it has {sorted(map(str, keys))}"
+            )
+        action = tensordict.get(self.tensor_keys.action)
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(
+                f"PQLLoss: key {self.tensor_keys.action!r} has {action.shape[-1]} coordinates, "
+                f"but the flow policy expects {self.action_dim}"
+            )
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        self._check_input(tensordict)
+        loss_flow, loss_pde, flow_metadata = self.flow_loss(tensordict)
+        loss_actor, actor_metadata = self.actor_loss(tensordict)
+        loss_qvalue, critic_metadata = self.qvalue_loss(tensordict)
+        tensordict.set(self.tensor_keys.priority, critic_metadata.pop("td_error"))
+        losses = {"loss_flow": loss_flow}
+        if loss_pde is not None:
+            losses["loss_pde"] = loss_pde
+        result = TensorDict(
+            {
+                **losses,
+                "loss_actor": loss_actor,
+                "loss_qvalue": loss_qvalue,
+                **flow_metadata,
+                **actor_metadata,
+                **critic_metadata,
+            }
+        )
+        self._clear_weakrefs(
+            tensordict,
+            result,
+            "flow_policy_params",
+            "actor_network_params",
+            "qvalue_network_params",
+            "target_qvalue_network_params",
+        )
+        return result
+
+
+class MissingKeyError(KeyError):
+    """A KeyError whose message prints as written (KeyError quotes its argument)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def _last_module(policy: TensorDictModuleBase) -> TensorDictModuleBase:
+    return policy[-1] if isinstance(policy, TensorDictSequential) else policy

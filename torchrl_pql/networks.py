@@ -1,0 +1,105 @@
+"""Networks with the paper's (Table 7) and FQL's defaults, as TorchRL modules."""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+
+PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
+
+
+def mlp(
+    in_features: int,
+    out_features: int,
+    hidden_sizes: Sequence[int] = PAPER_HIDDEN_SIZES,
+    *,
+    layer_norm: bool = False,
+) -> nn.Sequential:
+    """GELU MLP with Glorot-uniform kernels and zero biases, as in FQL.
+
+    With ``layer_norm`` a LayerNorm follows the activation of every hidden
+    layer (FQL's critic).
+    """
+    layers: list[nn.Module] = []
+    width = in_features
+    for size in hidden_sizes:
+        layers += [nn.Linear(width, size), nn.GELU()]
+        if layer_norm:
+            layers.append(nn.LayerNorm(size))
+        width = size
+    layers.append(nn.Linear(width, out_features))
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            nn.init.xavier_uniform_(layer.weight)
+            nn.init.zeros_(layer.bias)
+    return nn.Sequential(*layers)
+
+
+class ConcatMLP(nn.Module):
+    """An MLP over the concatenation of its inputs (the critic reads ``(s, a)``)."""
+
+    def __init__(self, network: nn.Module) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.network(torch.cat(inputs, -1))
+
+
+def make_pql_networks(
+    observation_dim: int,
+    action_dim: int,
+    *,
+    hidden_sizes: Sequence[int] = PAPER_HIDDEN_SIZES,
+    critic_hidden_sizes: Sequence[int] | None = None,
+    num_qvalue_nets: int = 2,
+    num_flow_steps: int = 10,
+    critic_layer_norm: bool = True,
+    actor_layer_norm: bool = False,
+    observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+    device: torch.device | str | None = None,
+) -> tuple[FlowMatchingPolicy, OneStepPolicy, list[TensorDictModule]]:
+    """Builds the flow policy, the one-step policy and the critics PQLLoss takes.
+
+    Defaults follow the paper's Table 7 and FQL: GELU MLPs of
+    ``[512, 512, 512, 512]``, Glorot-uniform init, LayerNorm in the critic,
+    2 independently initialised critics, 10 Euler steps. Time enters the
+    velocity field as a raw scalar concatenated with ``(s, a_t)``.
+
+    Returns:
+        ``(flow_policy, actor_network, critics)``; ``critics`` is a list of
+        ``num_qvalue_nets`` modules writing ``state_action_value``.
+    """
+    if observation_dim < 1 or action_dim < 1:
+        raise ValueError(f"observation_dim and action_dim must be >= 1, got {observation_dim}, {action_dim}")
+    critic_hidden_sizes = hidden_sizes if critic_hidden_sizes is None else critic_hidden_sizes
+    flow_policy = FlowMatchingPolicy(
+        mlp(observation_dim + action_dim + 1, action_dim, hidden_sizes, layer_norm=actor_layer_norm),
+        action_dim,
+        num_flow_steps,
+        in_keys=[observation_key],
+        out_keys=[action_key],
+    )
+    actor_network = OneStepPolicy(
+        mlp(observation_dim + action_dim, action_dim, hidden_sizes, layer_norm=actor_layer_norm),
+        action_dim,
+        in_keys=[observation_key],
+        out_keys=[action_key],
+    )
+    critics = [
+        TensorDictModule(
+            ConcatMLP(mlp(observation_dim + action_dim, 1, critic_hidden_sizes, layer_norm=critic_layer_norm)),
+            in_keys=[observation_key, action_key],
+            out_keys=["state_action_value"],
+        )
+        for _ in range(num_qvalue_nets)
+    ]
+    if device is not None:
+        flow_policy, actor_network = flow_policy.to(device), actor_network.to(device)
+        critics = [critic.to(device) for critic in critics]
+    return flow_policy, actor_network, critics

@@ -1,0 +1,121 @@
+"""Beta time sampling for the flow-matching loss (paper eq. 11, Algorithm 1 line 9)."""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+WEIGHTINGS = ("paper", "importance", "none")
+
+
+class BetaTimeSampler(TensorDictModuleBase):
+    """Draws flow times ``t ~ Beta(alpha, beta)`` and their loss weights.
+
+    PQL replaces FQL's uniform flow time by ``t ~ Beta(a, a)`` (``a = 3`` in the
+    paper, Table 7) and weights the behaviour-cloning term of each sample:
+
+    - ``"paper"``: ``w_t = t / (1 - t) * pdf(t)`` (eq. 11, Algorithm 1 line 9).
+      For ``alpha = beta = 3`` this is ``30 t^3 (1 - t)``, bounded by about 3.2,
+      with mean about 1.79 under Beta(3, 3). It is bounded whenever ``beta >= 2``.
+    - ``"importance"``: ``w_t = 1 / pdf(t)``, the weight of Proposition 1 that
+      makes the Beta-sampled loss an unbiased estimate of the uniform-time one.
+    - ``"none"``: ``w_t = 1``.
+
+    ``alpha = beta = 1`` is the uniform sampler of FQL. Samples are kept in the
+    open interval: a draw that float32 rounds to exactly 0 or 1 is moved to
+    ``eps`` or ``1 - eps`` (``eps`` the dtype's machine epsilon), so the
+    ``"paper"`` weight stays finite.
+
+    Args:
+        alpha (float, optional): first Beta parameter. Defaults to 3.
+        beta (float, optional): second Beta parameter; ``None`` means ``alpha``.
+        weighting (str, optional): ``"paper"``, ``"importance"`` or ``"none"``.
+            Defaults to ``"paper"``.
+
+    Keyword Args:
+        time_key (NestedKey, optional): where :meth:`forward` writes times.
+            Defaults to ``("pql", "time")``.
+        weight_key (NestedKey, optional): where :meth:`forward` writes weights.
+            Defaults to ``("pql", "time_weight")``.
+
+    Examples:
+        >>> sampler = BetaTimeSampler(3.0)
+        >>> time, weight = sampler.sample((256, 1))
+        >>> td = sampler(TensorDict(batch_size=[256]))  # writes [256, 1] tensors
+    """
+
+    def __init__(
+        self,
+        alpha: float = 3.0,
+        beta: float | None = None,
+        weighting: str = "paper",
+        *,
+        time_key: NestedKey = ("pql", "time"),
+        weight_key: NestedKey = ("pql", "time_weight"),
+    ) -> None:
+        super().__init__()
+        beta = alpha if beta is None else beta
+        for name, value in (("alpha", alpha), ("beta", beta)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"BetaTimeSampler: {name} must be a finite number > 0, got {value!r}")
+        if weighting not in WEIGHTINGS:
+            raise ValueError(f"BetaTimeSampler: weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        self.alpha = float(alpha)
+        self.beta = float(beta)
+        self.weighting = weighting
+        self.in_keys = []
+        self.out_keys = [time_key, weight_key]
+        self._log_norm = math.lgamma(self.alpha + self.beta) - math.lgamma(self.alpha) - math.lgamma(self.beta)
+
+    @property
+    def is_uniform(self) -> bool:
+        return self.alpha == 1.0 and self.beta == 1.0
+
+    def log_pdf(self, time: torch.Tensor) -> torch.Tensor:
+        """Log density of Beta(alpha, beta) at ``time``."""
+        return (
+            self._log_norm
+            + (self.alpha - 1) * torch.log(time)
+            + (self.beta - 1) * torch.log1p(-time)
+        )
+
+    def weight(self, time: torch.Tensor) -> torch.Tensor:
+        """The loss weight of each time, following ``weighting``."""
+        if self.weighting == "none":
+            return torch.ones_like(time)
+        if self.weighting == "importance":
+            return torch.exp(-self.log_pdf(time))
+        return torch.exp(torch.log(time) - torch.log1p(-time) + self.log_pdf(time))
+
+    def sample(
+        self,
+        shape: torch.Size | tuple[int, ...],
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns ``(time, weight)``, two tensors of ``shape``."""
+        dtype = torch.get_default_dtype() if dtype is None else dtype
+        if self.is_uniform:
+            time = torch.rand(shape, device=device, dtype=dtype)
+        else:
+            alpha = torch.tensor(self.alpha, device=device, dtype=dtype)
+            beta = torch.tensor(self.beta, device=device, dtype=dtype)
+            time = torch.distributions.Beta(alpha, beta).sample(shape)
+        eps = torch.finfo(dtype).eps
+        time = time.clamp(eps, 1 - eps)
+        return time, self.weight(time)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes times and weights of shape ``[*batch_size, 1]`` into ``tensordict``."""
+        device = tensordict.device
+        time, weight = self.sample((*tensordict.batch_size, 1), device=device)
+        tensordict.set(self.out_keys[0], time)
+        tensordict.set(self.out_keys[1], weight)
+        return tensordict
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, beta={self.beta}, weighting={self.weighting!r}"
