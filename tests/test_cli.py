@@ -1,0 +1,94 @@
+"""End to end through the console script: generate -> train -> eval -> resume, on tiny data."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from torchrl_pql.cli import main
+
+TINY = ["--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli-data")
+    assert main(["generate", "cube-single", "--episodes", "2", "--workers", "1", "--data-dir", str(path), "--no-progress"]) == 0
+    return path
+
+
+def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    assert npz.exists() and npz.with_name("cube-single-play-2ep-v0-val.npz").exists()
+    run = tmp_path / "run"
+    args = ["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY,
+            "--eval-interval", "4", "--eval-episodes", "1", "--checkpoint-interval", "4"]
+    assert main([*args, "--steps", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "transitions  2,000" in out and "eval success" in out and "curves.png" in out
+    config = json.loads((run / "config.json").read_text())
+    assert config["alpha"] == 300.0  # FQL's cube preset
+    assert config["jacobian_weight"] == 0.015 and config["beta_alpha"] == 3.0
+    assert main([*args, "--steps", "8", "--resume"]) == 0
+    assert "resumed" in capsys.readouterr().out
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert [r["step"] for r in metrics["eval"]] == [4, 8]
+    assert metrics["train"][-1]["step"] == 8
+    assert (run / "curves.png").stat().st_size > 1000
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(data_dir)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["step"] == 8 and 0 <= result["success"] <= 100
+
+
+def test_minari_train_and_eval(tmp_path, capsys):
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
+    import gymnasium as gym
+    import minari
+    import numpy as np
+
+    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=30))
+    rng = np.random.default_rng(0)
+    for episode in range(4):
+        env.reset(seed=episode)
+        for _ in range(30):
+            *_, terminated, truncated, _ = env.step(rng.uniform(-2, 2, size=1).astype(np.float32))
+            if terminated or truncated:
+                break
+    env.create_dataset(dataset_id="pqlcli/pendulum/random-v0", algorithm_name="random")
+    run = tmp_path / "run"
+    args = ["train", "minari:pqlcli/pendulum/random-v0", "--data-dir", str(tmp_path / "cache"), "--run-dir", str(run),
+            *TINY, "--steps", "4", "--eval-interval", "4", "--eval-episodes", "1", "--variant", "divergence"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "minari:pqlcli/pendulum/random-v0" in out and "eval return" in out
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(tmp_path / "cache")]) == 0
+    assert json.loads(capsys.readouterr().out)["episode_length"] == 30
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["train", "ogbench:cube-single-play-singletask-v0"], "does not exist"),
+        (["train", "nonsense"], "unknown dataset 'nonsense'"),
+        (["eval", "/nonexistent/run"], "not a run directory"),
+        (["info", "minari:nobody/none-v0"], "minari:nobody/none-v0"),
+    ],
+)
+def test_bad_input_gives_one_line_errors(argv, message, tmp_path, capsys):
+    assert main([*argv, "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("torchrl-pql: error:") and message in err and "\n" not in err
+
+
+def test_unknown_flag_and_unreadable_data_dir(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "torchrl_pql.cli", "train", "--bogus"], capture_output=True, text=True)
+    assert result.returncode == 2 and "unrecognized arguments: --bogus" in result.stderr
+    assert "Traceback" not in result.stderr
+    not_dir = tmp_path / "file"
+    not_dir.write_text("x")
+    result = subprocess.run(
+        [sys.executable, "-m", "torchrl_pql.cli", "info", "ogbench:cube-single-play-singletask-v0", "--data-dir", str(not_dir)],
+        capture_output=True, text=True,
+    )
+    assert result.returncode == 2 and "is not a directory" in result.stderr and "Traceback" not in result.stderr

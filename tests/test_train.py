@@ -1,0 +1,119 @@
+"""The training loop's guarantees: exact resume, atomic and verified checkpoints,
+non-finite values stop the run, signals checkpoint, large lambda stays finite."""
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from conftest import synthetic_dataset
+from torchrl_pql.train import (
+    NonFiniteError,
+    TrainConfig,
+    checkpoint_files,
+    load_latest_checkpoint,
+    save_checkpoint,
+    train,
+)
+
+
+def config(run_dir, **kw):
+    base = dict(
+        dataset="synthetic", hidden_sizes=(16, 16), batch_size=32, steps=20, eval_episodes=0,
+        log_interval=1, checkpoint_interval=10, run_dir=str(run_dir), progress=False, alpha=10.0,
+    )
+    return TrainConfig(**{**base, **kw})
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    data = synthetic_dataset()
+    full = train(config(tmp_path / "full"), data)
+    train(config(tmp_path / "split", steps=10), data)
+    resumed = train(config(tmp_path / "split", steps=20), data, resume=True)
+    assert [r["step"] for r in resumed["train"]] == list(range(1, 21))
+    for a, b in zip(full["train"][10:], resumed["train"][10:]):
+        for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "grad_norm"):
+            assert a[key] == b[key], (a["step"], key)
+    final_a = torch.load(tmp_path / "full" / "checkpoint-20.pt", weights_only=False)["loss"]
+    final_b = torch.load(tmp_path / "split" / "checkpoint-20.pt", weights_only=False)["loss"]
+    assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
+
+
+def test_corrupt_checkpoint_falls_back_to_the_previous(tmp_path):
+    data = synthetic_dataset()
+    train(config(tmp_path, steps=20), data)
+    files = checkpoint_files(tmp_path)
+    assert [f.name for f in files] == ["checkpoint-20.pt", "checkpoint-10.pt"]
+    files[0].write_bytes(files[0].read_bytes()[:1000])  # truncated
+    messages = []
+    payload = load_latest_checkpoint(tmp_path, log=messages.append)
+    assert payload["step"] == 10
+    assert "checkpoint-20.pt" in messages[0] and "corrupt or truncated" in messages[0]
+    resumed = train(config(tmp_path, steps=12), data, resume=True, log=messages.append)
+    assert resumed["train"][-1]["step"] == 12
+
+
+def test_atomic_write_keeps_the_old_file_on_a_crash(tmp_path, monkeypatch):
+    path = tmp_path / "checkpoint-1.pt"
+    save_checkpoint(path, {"step": 1})
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        save_checkpoint(path, {"step": 2})
+    assert torch.load(path, weights_only=False)["step"] == 1
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    train(config(tmp_path, steps=10), synthetic_dataset())
+    poisoned = synthetic_dataset(reward=math.nan)
+    with pytest.raises(NonFiniteError, match=r"step 11: loss 'loss_qvalue'"):
+        train(config(tmp_path, steps=20), poisoned, resume=True)
+    payload = load_latest_checkpoint(tmp_path)
+    assert payload["step"] == 10
+    assert all(torch.isfinite(v).all() for v in payload["loss"].values() if v.is_floating_point())
+    assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-10.pt"]
+
+
+@pytest.mark.parametrize("weight", [0.015, 1.0, 10.0])
+def test_large_jacobian_weights_stay_finite(tmp_path, weight):
+    metrics = train(config(tmp_path, steps=300, jacobian_weight=weight, log_interval=50, lr=1e-3), synthetic_dataset())
+    for row in metrics["train"]:
+        assert all(math.isfinite(v) for v in row.values()), row
+    assert metrics["train"][-1]["jacobian_norm_sq"] < metrics["train"][0]["jacobian_norm_sq"] or weight == 0.015
+
+
+def test_invalid_config_fails_before_training(tmp_path):
+    with pytest.raises(ValueError, match="variant"):
+        train(config(tmp_path, variant="bogus"), synthetic_dataset())
+    with pytest.raises(ValueError, match="batch_size"):
+        train(config(tmp_path, batch_size=0), synthetic_dataset())
+    with pytest.raises(ValueError, match="device 'gpu0'"):
+        train(config(tmp_path, device="gpu0"), synthetic_dataset())
+
+
+def test_sigterm_writes_a_checkpoint(tmp_path):
+    script = (
+        "import sys; sys.path.insert(0, %r)\n"
+        "from conftest import synthetic_dataset\n"
+        "from torchrl_pql.train import TrainConfig, train, Interrupted\n"
+        "cfg = TrainConfig(dataset='synthetic', hidden_sizes=(16,), batch_size=32, steps=10**7, eval_episodes=0,"
+        " log_interval=10**6, checkpoint_interval=10**6, run_dir=%r, progress=False)\n"
+        "print('started', flush=True)\n"
+        "try:\n    train(cfg, synthetic_dataset())\nexcept Interrupted as e:\n    print('interrupted', e, flush=True); sys.exit(130)\n"
+    ) % (os.path.dirname(__file__), str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "started"
+    time.sleep(4)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    assert "SIGTERM" in out
+    payload = load_latest_checkpoint(tmp_path)
+    assert payload is not None and payload["step"] > 0
