@@ -117,3 +117,16 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     assert "SIGTERM" in out
     payload = load_latest_checkpoint(tmp_path)
     assert payload is not None and payload["step"] > 0
+
+
+@pytest.mark.parametrize("kind", ["csv", "wandb", "tensorboard"])
+def test_loggers_write_offline(tmp_path, kind, monkeypatch):
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    train(config(tmp_path, steps=4, log_interval=2, logger=kind), synthetic_dataset())
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    if kind == "csv":
+        assert (tmp_path / "logs" / "scalars" / "train" / "loss_pde.csv").read_text().count("\n") == 2
+    elif kind == "wandb":
+        assert any(p.suffix == ".wandb" for p in files)
+    else:
+        assert any(p.name.startswith("events.out.tfevents") for p in files)

@@ -283,7 +283,8 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
             if step % cfg.log_interval == 0 or step == cfg.steps:
                 elapsed = time.perf_counter() - window_start
                 row = {"step": step, "steps_per_s": window_steps / elapsed, "grad_norm": grad_norm.item()}
-                row.update({k: v.item() for k, v in out.items() if v.ndim == 0})
+                # Per-sample diagnostics (FQL's q_loss, distillation_loss, target_value) as means.
+                row.update({k: v.float().mean().item() for k, v in out.items()})
                 history["train"].append(row)
                 if logger is not None:
                     for key, value in row.items():

@@ -1,0 +1,159 @@
+"""Learning quality: variants x seeds at a fixed budget, in the form of the paper's Tables 3-6.
+
+Each run is a ``torchrl-pql train`` process (several in parallel, threads split
+between them), started with ``--resume`` so an interrupted benchmark continues
+where it stopped. The table gives the final evaluation success (mean +- std over
+seeds, and each seed's value); the plot shows every variant's evaluation curve.
+
+    torchrl-pql generate cube-single                  # the official-size dataset, once
+    python benchmarks/scores.py --profile cpu         # PQL, PQL-PDE, PQL-Beta, FQL x 3 seeds
+    python benchmarks/scores.py --profile paper --device cuda
+
+Writes ``benchmarks/results/scores-<profile>.{json,md,png}``; runs live in the
+data directory (``<data-dir>/runs/scores-<profile>/``).
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import time
+
+from torchrl_pql.data.datasets import default_data_dir
+
+PROFILES = {
+    # the paper's networks and steps (Table 7), for a GPU
+    "paper": {"hidden_sizes": [512, 512, 512, 512], "steps": 1_000_000, "eval_interval": 100_000, "eval_episodes": 50},
+    # CPU: 12 runs finish in about two hours on 2 cores
+    "cpu": {"hidden_sizes": [256, 256], "steps": 25_000, "eval_interval": 5_000, "eval_episodes": 25},
+}
+NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
+
+
+def run_one(variant, seed, args, profile, threads, runs_dir):
+    run_dir = runs_dir / f"{variant}-seed{seed}"
+    if (run_dir / "metrics.json").exists():
+        return run_dir
+    cmd = [
+        sys.executable, "-m", "torchrl_pql.cli", "train", args.dataset, "--variant", variant, "--seed", str(seed),
+        "--steps", str(profile["steps"]), "--eval-interval", str(profile["eval_interval"]),
+        "--eval-episodes", str(profile["eval_episodes"]), "--hidden-sizes", *map(str, profile["hidden_sizes"]),
+        "--checkpoint-interval", str(profile["eval_interval"]), "--log-interval", "500",
+        "--run-dir", str(run_dir), "--threads", str(threads), "--device", args.device, "--no-progress", "--resume",
+        *(["--data-dir", args.data_dir] if args.data_dir else []),
+    ]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "stdout.log", "a") as log:
+        start = time.time()
+        code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    print(f"{variant} seed {seed}: exit {code} after {time.time() - start:.0f} s ({run_dir})", flush=True)
+    if code != 0:
+        raise RuntimeError(f"{variant} seed {seed} failed with exit {code}; see {run_dir / 'stdout.log'}")
+    return run_dir
+
+
+def collect(variants, seeds, runs_dir):
+    table = {}
+    for variant in variants:
+        runs = [json.loads((runs_dir / f"{variant}-seed{s}" / "metrics.json").read_text()) for s in seeds]
+        curves = [[(row["step"], row["success"]) for row in run["eval"]] for run in runs]
+        speeds = [statistics.median(r["steps_per_s"] for r in run["train"]) for run in runs]
+        table[variant] = {"curves": curves, "final": [c[-1][1] for c in curves], "steps_per_s": speeds}
+    return table
+
+
+def to_markdown(result):
+    lines = [
+        f"# Learning quality ({result['profile']})",
+        "",
+        f"- dataset: `{result['dataset']}`; budget: {result['config']}",
+        f"- machine: {result['machine']}; wall time {result['wall_minutes']:.0f} min",
+        f"- command: `{result['command']}`",
+        "",
+        "| variant | final success (%) | per seed | median steps/s per run |",
+        "|---|---:|---|---:|",
+    ]
+    for variant, row in result["table"].items():
+        final = row["final"]
+        std = statistics.stdev(final) if len(final) > 1 else 0.0
+        lines.append(
+            f"| {NAMES.get(variant, variant)} | {statistics.mean(final):.1f} ± {std:.1f} | "
+            f"{', '.join(f'{v:.0f}' for v in final)} | {statistics.median(row['steps_per_s']):.1f} |"
+        )
+    steps = [s for s, _ in next(iter(result["table"].values()))["curves"][0]]
+    lines += ["", "Mean success (%) at each evaluation:", "", "| variant | " + " | ".join(f"{s:,}" for s in steps) + " |",
+              "|---|" + "---:|" * len(steps)]
+    for variant, row in result["table"].items():
+        means = [statistics.mean(c[i][1] for c in row["curves"]) for i in range(len(steps))]
+        lines.append(f"| {NAMES.get(variant, variant)} | " + " | ".join(f"{m:.1f}" for m in means) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for variant, row in result["table"].items():
+        steps = np.array([s for s, _ in row["curves"][0]])
+        values = np.array([[v for _, v in c] for c in row["curves"]])
+        mean, std = values.mean(0), values.std(0)
+        ax.plot(steps, mean, marker="o", label=NAMES.get(variant, variant))
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("success (%)")
+    ax.set_title(result["dataset"].split(":")[-1], fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu")
+    parser.add_argument("--dataset", default="ogbench:cube-single-play-singletask-task2-v0")
+    parser.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--workers", type=int, default=2, help="runs in parallel")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--data-dir", default=None)
+    parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
+    args = parser.parse_args()
+    profile = PROFILES[args.profile]
+    data_dir = pathlib.Path(args.data_dir) if args.data_dir else default_data_dir()
+    runs_dir = data_dir / "runs" / f"scores-{args.profile}"
+    threads = max(1, (os.cpu_count() or 1) // args.workers) if args.device == "cpu" else 1
+    start = time.time()
+    jobs = [(v, s) for s in args.seeds for v in args.variants]
+    with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
+        for future in [pool.submit(run_one, v, s, args, profile, threads, runs_dir) for v, s in jobs]:
+            future.result()
+    import platform
+
+    result = {
+        "profile": args.profile,
+        "dataset": args.dataset,
+        "config": {**profile, "seeds": args.seeds, "workers": args.workers, "threads_per_run": threads},
+        "machine": f"{platform.node()}, {os.cpu_count()} cores, device {args.device}",
+        "command": "python benchmarks/scores.py " + " ".join(sys.argv[1:]),
+        "wall_minutes": (time.time() - start) / 60,
+        "table": collect(args.variants, args.seeds, runs_dir),
+    }
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"scores-{args.profile}.json").write_text(json.dumps(result, indent=2))
+    (out / f"scores-{args.profile}.md").write_text(to_markdown(result))
+    plot(result, out / f"scores-{args.profile}.png")
+    print(to_markdown(result))
+
+
+if __name__ == "__main__":
+    main()

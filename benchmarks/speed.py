@@ -1,0 +1,215 @@
+"""Update-step speed of PQL's settings against torchrl's FQLLoss, side by side.
+
+One full update = loss forward, backward, optimizer step and target update.
+Contenders are timed in alternation (round-robin, a few steps each) so that
+they share the machine's state; the figure quoted is the median over rounds.
+
+    python benchmarks/speed.py                       # the default grid (about 15 min on 2 cores)
+    python benchmarks/speed.py --profile quick       # cube-single shapes only
+    python benchmarks/speed.py --compile             # also torch.compile'd losses
+    python benchmarks/speed.py --device cuda         # on a GPU
+
+Writes ``benchmarks/results/speed-<profile>.json`` and ``.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import platform
+import statistics
+import time
+
+import tensordict
+import torch
+import torchrl
+from tensordict import TensorDict
+from torch.utils.flop_counter import FlopCounterMode
+from torchrl.objectives import FQLLoss, SoftUpdate
+
+from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
+
+SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
+SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256)}
+SETTINGS = {
+    "fql (torchrl FQLLoss)": None,
+    "pql no regularizer": dict(jacobian_regularizer=None),
+    "pql hutchinson 1 uniform (default)": dict(),
+    "pql hutchinson 1 shared": dict(jacobian_regularizer=JacobianRegularizer(time="shared")),
+    "pql hutchinson 2": dict(jacobian_regularizer=JacobianRegularizer(num_probes=2)),
+    "pql hutchinson 4": dict(jacobian_regularizer=JacobianRegularizer(num_probes=4)),
+    "pql exact": dict(jacobian_regularizer=JacobianRegularizer(estimator="exact")),
+    "pql divergence (2 probes)": dict(jacobian_regularizer=JacobianRegularizer(penalty="divergence", num_probes=2)),
+}
+PROFILES = {
+    # (size, shape, batch, settings)
+    "quick": [("cpu", "cube-single", 256, None), ("paper", "cube-single", 256, None)],
+    "default": [
+        ("paper", "cube-single", 256, None),
+        ("cpu", "cube-single", 256, None),
+        *[("paper", shape, 256, ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared", "pql exact"]) for shape in ("ant", "adroit", "humanoid")],
+        *[("paper", "cube-single", batch, ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]) for batch in (64, 1024)],
+    ],
+}
+
+
+def make_batch(batch, obs, act, device):
+    return TensorDict(
+        {
+            "observation": torch.randn(batch, obs),
+            "action": torch.rand(batch, act) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch, obs),
+                "reward": torch.randn(batch, 1),
+                "done": torch.zeros(batch, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, 1, dtype=torch.bool),
+            },
+        },
+        [batch],
+        device=device,
+    )
+
+
+class Contender:
+    def __init__(self, name, setting, hidden, obs, act, device, compile_loss):
+        torch.manual_seed(0)
+        nets = make_pql_networks(obs, act, hidden_sizes=hidden, device=device)
+        if setting is None:
+            self.loss = FQLLoss(*nets, alpha=300.0)
+        else:
+            self.loss = PQLLoss(*nets, alpha=300.0, time_sampler=BetaTimeSampler(3.0), **setting)
+        self.loss.make_value_estimator(gamma=0.99)
+        self.name = name
+        self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4)
+        self.updater = SoftUpdate(self.loss, tau=0.005)
+        self.forward = torch.compile(self.loss) if compile_loss else self.loss
+
+    def step(self, batch):
+        out = self.forward(batch)
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        self.optim.zero_grad(set_to_none=True)
+        total.backward()
+        self.optim.step()
+        self.updater.step()
+
+    def flops(self, batch):
+        with FlopCounterMode(display=False) as counter:
+            self.step(batch)
+        return counter.get_total_flops()
+
+
+def matmul_gflops(device, n=2048, reps=10):
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    for _ in range(2):
+        a @ b
+    sync(device)
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        a @ b
+        sync(device)
+        times.append(time.perf_counter() - start)
+    return 2 * n**3 / statistics.median(times) / 1e9
+
+
+def sync(device):
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def run_case(size, shape, batch_size, names, args):
+    obs, act = SHAPES[shape]
+    names = names or list(SETTINGS)
+    contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile) for n in names]
+    batch = make_batch(batch_size, obs, act, args.device)
+    for c in contenders:  # warm-up (and compilation)
+        for _ in range(args.warmup):
+            c.step(batch)
+    sync(args.device)
+    per_round = {c.name: [] for c in contenders}
+    for _ in range(args.rounds):
+        for c in contenders:
+            start = time.perf_counter()
+            for _ in range(args.steps):
+                c.step(batch)
+            sync(args.device)
+            per_round[c.name].append((time.perf_counter() - start) / args.steps)
+    flops = {c.name: c.flops(batch) for c in contenders} if args.device == "cpu" and not args.compile else {}
+    base = statistics.median(per_round[names[0]])
+    rows = []
+    for name in names:
+        ms = statistics.median(per_round[name])
+        rows.append(
+            {
+                "size": size, "shape": shape, "obs": obs, "act": act, "batch": batch_size, "setting": name,
+                "ms_per_step": 1000 * ms, "steps_per_s": 1 / ms, "ratio_to_fql": ms / base,
+                "gflop_per_step": flops.get(name, float("nan")) / 1e9,
+                "rounds_ms": [1000 * t for t in per_round[name]],
+            }
+        )
+    return rows
+
+
+def to_markdown(result):
+    lines = [
+        f"# Update-step speed ({result['profile']})",
+        "",
+        f"- machine: {result['machine']}",
+        f"- versions: torch {result['torch']}, torchrl {result['torchrl']}, tensordict {result['tensordict']}",
+        f"- command: `{result['command']}`",
+        f"- {result['rounds']} alternating rounds of {result['steps']} steps; medians; "
+        f"compile {'on' if result['compile'] else 'off'}; device {result['device']}; threads {result['threads']}",
+        f"- large float32 matmul: {result['matmul_gflops']:.0f} GFLOP/s",
+        "",
+        "| size | obs/act | batch | setting | ms/step | steps/s | x FQLLoss | GFLOP/step | % of matmul peak |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in result["rows"]:
+        frac = r["gflop_per_step"] * r["steps_per_s"] / result["matmul_gflops"] * 100
+        lines.append(
+            f"| {r['size']} | {r['obs']}/{r['act']} | {r['batch']} | {r['setting']} | {r['ms_per_step']:.1f} | "
+            f"{r['steps_per_s']:.1f} | {r['ratio_to_fql']:.2f} | {r['gflop_per_step']:.2f} | {frac:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="default")
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--compile", action="store_true")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = []
+    for size, shape, batch, names in PROFILES[args.profile]:
+        case = run_case(size, shape, batch, names, args)
+        rows += case
+        for r in case:
+            print(f"{size:>5} {shape:>11} b{batch:<5} {r['setting']:<36} {r['ms_per_step']:8.1f} ms  {r['steps_per_s']:6.1f}/s  x{r['ratio_to_fql']:.2f}", flush=True)
+    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or platform.machine()
+    result = {
+        "profile": args.profile + ("-compile" if args.compile else "") + ("" if args.device == "cpu" else f"-{args.device}"),
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": f"{platform.node()} {device_name}, {torch.get_num_threads()} threads",
+        "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
+        "command": "python benchmarks/speed.py " + " ".join(f"--{k} {v}" for k, v in vars(args).items() if k not in ("out",) and v not in (None, False)),
+        "rounds": args.rounds, "steps": args.steps, "compile": args.compile, "device": args.device,
+        "threads": torch.get_num_threads(), "matmul_gflops": matmul_gflops(args.device), "rows": rows,
+    }
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"speed-{result['profile']}"
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=2))
+    (out / f"{stem}.md").write_text(to_markdown(result))
+    print(f"wrote {out / stem}.json and .md")
+
+
+if __name__ == "__main__":
+    main()
