@@ -30,7 +30,7 @@ PROFILES = {
     # the paper's networks and steps (Table 7), for a GPU
     "paper": {"hidden_sizes": [512, 512, 512, 512], "steps": 1_000_000, "eval_interval": 100_000, "eval_episodes": 50},
     # CPU: 12 runs finish in about two hours on 2 cores
-    "cpu": {"hidden_sizes": [256, 256], "steps": 25_000, "eval_interval": 5_000, "eval_episodes": 25},
+    "cpu": {"hidden_sizes": [256, 256], "steps": 20_000, "eval_interval": 5_000, "eval_episodes": 25},
 }
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 

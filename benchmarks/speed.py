@@ -25,7 +25,8 @@ import tensordict
 import torch
 import torchrl
 from tensordict import TensorDict
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
@@ -94,9 +95,27 @@ class Contender:
         self.updater.step()
 
     def flops(self, batch):
-        with FlopCounterMode(display=False) as counter:
+        with FlopCount() as counter:
             self.step(batch)
-        return counter.get_total_flops()
+        return counter.total
+
+
+class FlopCount(TorchDispatchMode):
+    """Counts matmul/conv FLOPs with torch's own formulas (``torch.utils.flop_counter``).
+
+    FlopCounterMode itself cannot be used: its module tracker tests TensorDictParams
+    for truth, which tensordict forbids.
+    """
+
+    total = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        out = func(*args, **kwargs)
+        formula = flop_registry.get(func._overloadpacket)
+        if formula is not None:
+            self.total += formula(*args, **kwargs, out_val=out)
+        return out
 
 
 def matmul_gflops(device, n=2048, reps=10):
@@ -118,9 +137,12 @@ def sync(device):
         torch.cuda.synchronize()
 
 
+COMPILE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]
+
+
 def run_case(size, shape, batch_size, names, args):
     obs, act = SHAPES[shape]
-    names = names or list(SETTINGS)
+    names = names or (COMPILE_SETTINGS if args.compile else list(SETTINGS))
     contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile) for n in names]
     batch = make_batch(batch_size, obs, act, args.device)
     for c in contenders:  # warm-up (and compilation)

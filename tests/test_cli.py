@@ -1,11 +1,11 @@
 """End to end through the console script: generate -> train -> eval -> resume, on tiny data."""
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
+from conftest import create_minari_dataset
 from torchrl_pql.cli import main
 
 TINY = ["--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress"]
@@ -42,20 +42,9 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
 
 
 def test_minari_train_and_eval(tmp_path, capsys):
-    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
-    import gymnasium as gym
-    import minari
-    import numpy as np
-
-    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=30))
-    rng = np.random.default_rng(0)
-    for episode in range(4):
-        env.reset(seed=episode)
-        for _ in range(30):
-            *_, terminated, truncated, _ = env.step(rng.uniform(-2, 2, size=1).astype(np.float32))
-            if terminated or truncated:
-                break
-    env.create_dataset(dataset_id="pqlcli/pendulum/random-v0", algorithm_name="random")
+    create_minari_dataset(
+        tmp_path / "minari", "pqlcli/pendulum/random-v0", episodes=4, steps=30, ref_min_score=-300.0, ref_max_score=-100.0
+    )
     run = tmp_path / "run"
     args = ["train", "minari:pqlcli/pendulum/random-v0", "--data-dir", str(tmp_path / "cache"), "--run-dir", str(run),
             *TINY, "--steps", "4", "--eval-interval", "4", "--eval-episodes", "1", "--variant", "divergence"]
@@ -63,7 +52,10 @@ def test_minari_train_and_eval(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "minari:pqlcli/pendulum/random-v0" in out and "eval return" in out
     assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(tmp_path / "cache")]) == 0
-    assert json.loads(capsys.readouterr().out)["episode_length"] == 30
+    result = json.loads(capsys.readouterr().out)
+    assert result["episode_length"] == 30
+    # D4RL-style normalised score from the dataset's reference returns.
+    assert result["normalized_score"] == pytest.approx(100 * (result["return"] + 300) / 200)
 
 
 @pytest.mark.parametrize(

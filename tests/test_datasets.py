@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import create_minari_dataset
 from torchrl_pql.data.datasets import (
     DatasetError,
     denormalize_actions,
@@ -120,22 +121,8 @@ def test_truncated_ogbench_file(ogbench_file, tmp_path):
 @pytest.fixture(scope="session")
 def minari_dataset(tmp_path_factory):
     """A Minari dataset created here with minari.DataCollector (action bounds [-2, 2])."""
-    import os
-
     root = tmp_path_factory.mktemp("minari")
-    os.environ["MINARI_DATASETS_PATH"] = str(root / "datasets")
-    import gymnasium as gym
-    import minari
-
-    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=40))
-    rng = np.random.default_rng(0)
-    for episode in range(3):
-        env.reset(seed=episode)
-        for _ in range(40):
-            *_, terminated, truncated, _ = env.step(rng.uniform(-2, 2, size=1).astype(np.float32))
-            if terminated or truncated:
-                break
-    dataset = env.create_dataset(dataset_id="pqltest/pendulum/random-v0", algorithm_name="uniform random")
+    dataset = create_minari_dataset(root / "datasets", "pqltest/pendulum/random-v0", episodes=3, steps=40)
     return dataset, root
 
 
@@ -166,3 +153,13 @@ def test_minari_round_trip_through_torchrl(minari_dataset):
 def test_unknown_minari_id_is_named(minari_dataset, tmp_path):
     with pytest.raises(DatasetError, match="minari:nobody/nothing-v0"):
         load_minari("nobody/nothing-v0", root=tmp_path, download=False)
+
+
+def test_data_dir_flag_and_environment_variable(monkeypatch, tmp_path):
+    from torchrl_pql.data.datasets import default_data_dir
+
+    monkeypatch.setenv("TORCHRL_PQL_DATA", str(tmp_path / "pql"))
+    assert default_data_dir() == tmp_path / "pql"
+    monkeypatch.delenv("TORCHRL_PQL_DATA")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert default_data_dir() == tmp_path / "cache" / "torchrl_pql"

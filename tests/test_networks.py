@@ -12,11 +12,13 @@ def test_paper_defaults():
     linears = [m for m in flow.module.velocity_network if isinstance(m, nn.Linear)]
     assert [m.out_features for m in linears] == [512, 512, 512, 512, 5]
     assert linears[0].in_features == 28 + 5 + 1
-    assert any(isinstance(m, nn.GELU) for m in flow.module.velocity_network)
+    gelus = [m for m in flow.module.velocity_network if isinstance(m, nn.GELU)]
+    assert len(gelus) == 4 and gelus[0].approximate == "tanh"  # flax's nn.gelu default, as in FQL
     critic_layers = list(critics[0].module.network)
     # LayerNorm follows the activation of every hidden layer.
     assert [type(m) for m in critic_layers[:3]] == [nn.Linear, nn.GELU, nn.LayerNorm]
     assert sum(isinstance(m, nn.LayerNorm) for m in critic_layers) == 4
+    assert critic_layers[2].eps == 1e-6
     assert not any(isinstance(m, nn.LayerNorm) for m in actor.module.network)
     # Glorot-uniform kernels, zero biases, independently initialised critics.
     bound = (6 / (34 + 512)) ** 0.5

@@ -11,7 +11,7 @@ from torchrl_pql import BetaTimeSampler
 @pytest.mark.parametrize("alpha,beta", [(3.0, None), (2.0, 5.0), (0.5, 0.5), (1.0, 1.0)])
 def test_samples_follow_beta(alpha, beta):
     torch.manual_seed(0)
-    sampler = BetaTimeSampler(alpha, beta)
+    sampler = BetaTimeSampler(alpha, beta, weighting="none")
     time, weight = sampler.sample((20000,))
     assert time.shape == weight.shape == (20000,)
     assert ((time > 0) & (time < 1)).all()
@@ -50,9 +50,11 @@ def test_uniform_sampler_is_uniform():
     time, weight = BetaTimeSampler(1.0, 1.0, "none").sample((10000,))
     assert stats.kstest(time.numpy(), "uniform").pvalue > 1e-3
     assert torch.equal(weight, torch.ones(10000))
-    # Uniform Beta(1, 1) "paper" weight is t / (1 - t).
+    # Uniform Beta(1, 1) "paper" weight is t / (1 - t), unbounded: a warning says so.
     t = torch.tensor([0.25, 0.5])
-    torch.testing.assert_close(BetaTimeSampler(1.0).weight(t), t / (1 - t))
+    with pytest.warns(UserWarning, match="unbounded"):
+        sampler = BetaTimeSampler(1.0)
+    torch.testing.assert_close(sampler.weight(t), t / (1 - t))
 
 
 def test_seeded_and_dtype_device():

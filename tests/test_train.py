@@ -98,7 +98,8 @@ def test_invalid_config_fails_before_training(tmp_path):
         train(config(tmp_path, device="gpu0"), synthetic_dataset())
 
 
-def test_sigterm_writes_a_checkpoint(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signals_write_a_checkpoint(tmp_path, sig):
     script = (
         "import sys; sys.path.insert(0, %r)\n"
         "from conftest import synthetic_dataset\n"
@@ -111,10 +112,10 @@ def test_sigterm_writes_a_checkpoint(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "started"
     time.sleep(4)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, out
-    assert "SIGTERM" in out
+    assert signal.Signals(sig).name in out
     payload = load_latest_checkpoint(tmp_path)
     assert payload is not None and payload["step"] > 0
 

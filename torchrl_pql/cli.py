@@ -55,7 +55,21 @@ class CLIError(Exception):
     pass
 
 
+_CHOICES = {
+    "variant": sorted(VARIANTS),
+    "optimizer": ["adam", "adamw"],
+    "q_aggregation": ["mean", "min"],
+    "estimator": ["hutchinson", "exact"],
+    "probe": ["gaussian", "rademacher"],
+    "regularizer_time": ["uniform", "shared"],
+    "weighting": ["paper", "importance", "none"],
+    "logger": ["csv", "wandb", "tensorboard", "none"],
+}
+_OPTIONAL_INTS = ("num_probes", "task", "threads")
+
+
 def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per TrainConfig field; unset flags stay absent so presets can fill them."""
     from torchrl_pql.train import TrainConfig
 
     for field in dataclasses.fields(TrainConfig):
@@ -64,25 +78,14 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
         flag = "--" + field.name.replace("_", "-")
         kwargs = {"default": argparse.SUPPRESS, "dest": field.name, "help": _HELP.get(field.name)}
         default = field.default
-        if field.type in ("bool",) or isinstance(default, bool):
+        if isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kwargs)
         elif field.name == "hidden_sizes":
             parser.add_argument(flag, type=int, nargs="+", **kwargs)
-        elif isinstance(default, (int, float)) and not isinstance(default, bool) or field.name == "num_probes" or field.name == "task" or field.name == "threads":
-            kind = float if isinstance(default, float) else int
-            parser.add_argument(flag, type=kind, **kwargs)
+        elif isinstance(default, (int, float)) or field.name in _OPTIONAL_INTS:
+            parser.add_argument(flag, type=float if isinstance(default, float) else int, **kwargs)
         else:
-            choices = {
-                "variant": sorted(VARIANTS),
-                "optimizer": ["adam", "adamw"],
-                "q_aggregation": ["mean", "min"],
-                "estimator": ["hutchinson", "exact"],
-                "probe": ["gaussian", "rademacher"],
-                "regularizer_time": ["uniform", "shared"],
-                "weighting": ["paper", "importance", "none"],
-                "logger": ["csv", "wandb", "tensorboard", "none"],
-            }.get(field.name)
-            parser.add_argument(flag, choices=choices, **kwargs)
+            parser.add_argument(flag, choices=_CHOICES.get(field.name), **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:

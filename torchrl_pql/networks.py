@@ -21,15 +21,16 @@ def mlp(
 ) -> nn.Sequential:
     """GELU MLP with Glorot-uniform kernels and zero biases, as in FQL.
 
-    With ``layer_norm`` a LayerNorm follows the activation of every hidden
-    layer (FQL's critic).
+    GELU is the tanh approximation and LayerNorm's epsilon 1e-6, flax's
+    defaults, which FQL uses. With ``layer_norm`` a LayerNorm follows the
+    activation of every hidden layer (FQL's critic).
     """
     layers: list[nn.Module] = []
     width = in_features
     for size in hidden_sizes:
-        layers += [nn.Linear(width, size), nn.GELU()]
+        layers += [nn.Linear(width, size), nn.GELU(approximate="tanh")]
         if layer_norm:
-            layers.append(nn.LayerNorm(size))
+            layers.append(nn.LayerNorm(size, eps=1e-6))
         width = size
     layers.append(nn.Linear(width, out_features))
     for layer in layers:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -22,9 +23,14 @@ class BetaTimeSampler(TensorDictModuleBase):
       with mean about 1.79 under Beta(3, 3). It is bounded whenever ``beta >= 2``.
     - ``"importance"``: ``w_t = 1 / pdf(t)``, the weight of Proposition 1 that
       makes the Beta-sampled loss an unbiased estimate of the uniform-time one.
+      Its variance is infinite for ``alpha >= 2`` or ``beta >= 2`` (rare draws
+      near 0 or 1 get very large weights): a diagnostic more than a default.
     - ``"none"``: ``w_t = 1``.
 
-    ``alpha = beta = 1`` is the uniform sampler of FQL. Samples are kept in the
+    ``alpha = beta = 1`` draws FQL's uniform time; FQL's unweighted loss is
+    ``weighting="none"`` (the ``"paper"`` weight is then ``t / (1 - t)``).
+    With ``"paper"`` and ``beta < 2`` the weight is unbounded near ``t = 1``
+    and a warning is issued. Samples are kept in the
     open interval: a draw that float32 rounds to exactly 0 or 1 is moved to
     ``eps`` or ``1 - eps`` (``eps`` the dtype's machine epsilon), so the
     ``"paper"`` weight stays finite.
@@ -63,6 +69,12 @@ class BetaTimeSampler(TensorDictModuleBase):
                 raise ValueError(f"BetaTimeSampler: {name} must be a finite number > 0, got {value!r}")
         if weighting not in WEIGHTINGS:
             raise ValueError(f"BetaTimeSampler: weighting must be one of {WEIGHTINGS}, got {weighting!r}")
+        if weighting == "paper" and beta < 2:
+            warnings.warn(
+                f"BetaTimeSampler: with weighting='paper' and beta={beta} < 2 the weight t/(1-t)*pdf(t) "
+                "is unbounded near t = 1 (the paper uses alpha = beta = 3)",
+                stacklevel=2,
+            )
         self.alpha = float(alpha)
         self.beta = float(beta)
         self.weighting = weighting
