@@ -238,3 +238,15 @@ def test_batch_dims_beyond_one(networks):
     out = loss(td)
     for key in loss.out_keys:
         assert out[key].shape == (3, 4), key
+
+
+def test_torch_compile_runs_pql(networks, batch):
+    # The JVP runs eagerly under compile (inductor cannot compile forward-mode AD
+    # through nn.Linear in torch 2.13); the rest of the loss compiles around it.
+    loss = make_loss(networks)
+    out = torch.compile(loss)(batch.clone())  # compiled random draws differ from eager ones
+    assert set(loss.out_keys) <= set(out.keys())
+    total = sum(out[k] for k in loss.out_keys)
+    assert torch.isfinite(total)
+    total.backward()
+    assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)

@@ -90,6 +90,9 @@ class JacobianRegularizer(nn.Module):
             return torch.randn(shape, device=x.device, dtype=x.dtype)
         return torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1)
 
+    # Inductor (torch 2.13) fails on forward-mode AD through nn.Linear ("ZeroTensors are
+    # immutable"); under torch.compile the JVP runs eagerly and the rest of the loss compiles.
+    @torch.compiler.disable
     def value_and_penalty(
         self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
