@@ -27,7 +27,7 @@ QUICKSTART_ENV = "cube-single"
 QUICKSTART_EPISODES = 100
 QUICKSTART = {
     "hidden_sizes": (256, 256),
-    "steps": 15_000,
+    "steps": 25_000,
     "eval_interval": 5_000,
     "eval_episodes": 25,
     "checkpoint_interval": 5_000,

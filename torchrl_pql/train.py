@@ -313,19 +313,19 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
 
 def summary_table(metrics: dict) -> str:
     """The final numbers as a small text table."""
-    lines = [f"{'dataset':<18}{metrics['dataset']}", f"{'variant':<18}{metrics['config']['variant']}"]
+    lines = [f"{'dataset':<24}{metrics['dataset']}", f"{'variant':<24}{metrics['config']['variant']}"]
     if metrics["train"]:
         last = metrics["train"][-1]
-        lines.append(f"{'steps':<18}{last['step']:,}")
+        lines.append(f"{'steps':<24}{last['step']:,}")
         speeds = [row["steps_per_s"] for row in metrics["train"]]
-        lines.append(f"{'steps/s (median)':<18}{float(np.median(speeds)):.1f}")
+        lines.append(f"{'steps/s (median)':<24}{float(np.median(speeds)):.1f}")
         for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq"):
             if key in last:
-                lines.append(f"{key:<18}{last[key]:.4g}")
+                lines.append(f"{key:<24}{last[key]:.4g}")
     for row in metrics["eval"][-1:]:
         for key, value in row.items():
             if key != "step":
-                lines.append(f"{'eval ' + key:<18}{value:.4g}")
+                lines.append(f"{'eval ' + key:<24}{value:.4g}")
     return "\n".join(lines)
 
 
