@@ -126,6 +126,17 @@ def minari_dataset(tmp_path_factory):
     return dataset, root
 
 
+def test_torchrl_015_minari_bug_is_real(minari_dataset, tmp_path):
+    """The bug our loader repairs: torchrl 0.15's MinariExperienceReplay stores zeros."""
+    from torchrl.data.datasets import MinariExperienceReplay
+
+    replay = MinariExperienceReplay(
+        "pqltest/pendulum/random-v0", batch_size=1, root=str(tmp_path), load_from_local_minari=True
+    )
+    assert len(replay) == 120
+    assert (replay[:]["observation"] == 0).all() and (replay[:]["action"] == 0).all()
+
+
 def test_minari_round_trip_through_torchrl(minari_dataset):
     dataset, root = minari_dataset
     data = load_minari("pqltest/pendulum/random-v0", root=root / "torchrl", download=False)

@@ -282,16 +282,24 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         ("next", "terminated"): arrays["terminated"].reshape(-1, 1),
         ("next", "truncated"): arrays["truncated"].reshape(-1, 1),
     }
-    storage = replay._storage._storage
-    if stored.shape[0] != len(arrays["obs"]):
-        raise DatasetError(f"{where}: TorchRL stored {stored.shape[0]} transitions, Minari has {len(arrays['obs'])}")
-    if not all(np.array_equal(stored.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items()):
-        # torchrl 0.15 bug: the memory map is empty. Fill it in place from Minari's episodes.
+    n = len(arrays["obs"])
+
+    def matches(td) -> bool:
+        return all(np.array_equal(td.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items())
+
+    if stored.shape[0] != n:
+        raise DatasetError(f"{where}: TorchRL stored {stored.shape[0]} transitions, Minari has {n}")
+    if not matches(stored):
+        # torchrl 0.15 bug: the memory map is empty. Write Minari's values into TorchRL's storage.
+        fixed = stored.clone()
         for key, value in expected.items():
-            storage.get(key).copy_(torch.as_tensor(value).to(storage.get(key).dtype).reshape(storage.get(key).shape))
-        storage.get(("next", "done")).copy_(storage.get(("next", "terminated")) | storage.get(("next", "truncated")))
-        storage.get("episode").copy_(torch.as_tensor(arrays["episode"]).to(storage.get("episode").dtype))
+            fixed.set(key, torch.as_tensor(value).to(fixed.get(key).dtype).reshape(fixed.get(key).shape))
+        fixed.set(("next", "done"), fixed.get(("next", "terminated")) | fixed.get(("next", "truncated")))
+        fixed.set("episode", torch.as_tensor(arrays["episode"]).to(fixed.get("episode").dtype))
+        replay.storage.set(torch.arange(n), fixed, set_cursor=False)
         stored = replay[:]
+        if not matches(stored):
+            raise DatasetError(f"{where}: TorchRL's storage still differs from Minari's episodes after the repair")
     space = dataset.spec.action_space
     low, high = np.asarray(space.low, np.float64).reshape(-1), np.asarray(space.high, np.float64).reshape(-1)
     action, clipped = _to_unit_actions(stored["action"].numpy().astype(np.float64), low, high, where)
