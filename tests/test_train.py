@@ -131,3 +131,22 @@ def test_loggers_write_offline(tmp_path, kind, monkeypatch):
         assert any(p.suffix == ".wandb" for p in files)
     else:
         assert any(p.name.startswith("events.out.tfevents") for p in files)
+
+
+def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
+    import torchrl_pql.train as train_module
+
+    train(config(tmp_path, steps=10), synthetic_dataset())
+    before = load_latest_checkpoint(tmp_path)["loss"]
+    real = torch.nn.utils.get_total_norm
+    calls = {"n": 0}
+
+    def norm_that_breaks(grads):
+        calls["n"] += 1
+        return torch.tensor(float("inf")) if calls["n"] == 3 else real(grads)
+
+    monkeypatch.setattr(train_module.torch.nn.utils, "get_total_norm", norm_that_breaks)
+    with pytest.raises(NonFiniteError, match=r"step 13: 'gradient norm' is \[inf\]"):
+        train(config(tmp_path, steps=20), synthetic_dataset(), resume=True)
+    after = load_latest_checkpoint(tmp_path)
+    assert after["step"] == 10 and all(torch.equal(before[k], after["loss"][k]) for k in before)

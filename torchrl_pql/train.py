@@ -191,7 +191,8 @@ def make_logger(cfg: TrainConfig, run_dir: pathlib.Path):
 def _check_finite(values: dict[str, torch.Tensor], step: int, what: str) -> None:
     for key, value in values.items():
         if not torch.isfinite(value).all():
-            raise NonFiniteError(f"step {step}: {what} {key!r} is {value.detach().flatten()[:4].tolist()} (not finite)")
+            label = f"{what} {key!r}".strip()
+            raise NonFiniteError(f"step {step}: {label} is {value.detach().flatten()[:4].tolist()} (not finite)")
 
 
 def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:
