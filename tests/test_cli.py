@@ -73,6 +73,15 @@ def test_bad_input_gives_one_line_errors(argv, message, tmp_path, capsys):
     assert err.startswith("torchrl-pql: error:") and message in err and "\n" not in err
 
 
+def test_run_dir_that_is_a_file(data_dir, tmp_path, capsys):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    not_dir = tmp_path / "taken"
+    not_dir.write_text("x")
+    assert main(["train", str(npz), "--run-dir", str(not_dir), "--data-dir", str(data_dir), *TINY, "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("torchrl-pql: error:") and "taken" in err and "\n" not in err
+
+
 def test_unknown_flag_and_unreadable_data_dir(tmp_path):
     result = subprocess.run([sys.executable, "-m", "torchrl_pql.cli", "train", "--bogus"], capture_output=True, text=True)
     assert result.returncode == 2 and "unrecognized arguments: --bogus" in result.stderr

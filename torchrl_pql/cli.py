@@ -1,6 +1,6 @@
 """``torchrl-pql``: train, evaluate and generate data from one command.
 
-    torchrl-pql train                                   # the embedded default (CPU, ~10 min)
+    torchrl-pql train                                   # the embedded default (CPU, ~14 min)
     torchrl-pql train ogbench:cube-single-play-singletask-task2-v0 --variant pql
     torchrl-pql train minari:D4RL/pen/human-v2 --steps 500000 --device cuda
     torchrl-pql eval RUN_DIR --episodes 50
@@ -22,7 +22,7 @@ from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.loss import VARIANTS
 from torchrl_pql.presets import PQL_DEFAULTS, task_preset
 
-# The embedded default: a small real experiment that fits 2 CPU cores in about 10 minutes.
+# The embedded default: a small real experiment on 2 CPU cores (about 14 minutes measured).
 QUICKSTART_ENV = "cube-single"
 QUICKSTART_EPISODES = 100
 QUICKSTART = {
@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as err:
         print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
         return 130
-    except (CLIError, DatasetError, NonFiniteError, ValueError, FileNotFoundError, PermissionError) as err:
+    except (CLIError, DatasetError, NonFiniteError, ValueError, OSError) as err:
         print(f"torchrl-pql: error: {err}", file=sys.stderr)
         return 2
 
