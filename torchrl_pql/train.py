@@ -179,7 +179,7 @@ def make_logger(cfg: TrainConfig, run_dir: pathlib.Path):
     name = run_dir.name
     if cfg.logger == "wandb":
         # Offline unless the user asks for WANDB_MODE=online: runs without a network; sync later.
-        offline = os.environ.get("WANDB_MODE", "offline") == "offline"
+        offline = os.environ.setdefault("WANDB_MODE", "offline") == "offline"
         return get_logger("wandb", logger_name=str(run_dir), experiment_name=name, project="torchrl_pql", offline=offline)
     if cfg.logger == "tensorboard":
         return get_logger("tensorboard", logger_name=str(run_dir), experiment_name=name)
