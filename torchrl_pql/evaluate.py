@@ -11,7 +11,7 @@ from torchrl.envs import DoubleToFloat, TransformedEnv
 from torchrl.envs.libs.gym import GymWrapper
 from torchrl.envs.gym_like import default_info_dict_reader
 
-from torchrl_pql.data.datasets import OfflineDataset
+from torchrl_pql.data.datasets import OfflineDataset, denormalize_actions
 
 
 class ActionToEnv(nn.Module):
@@ -23,7 +23,7 @@ class ActionToEnv(nn.Module):
         self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
 
     def forward(self, action: torch.Tensor) -> torch.Tensor:
-        return self.low + (action + 1) * (self.high - self.low) / 2
+        return denormalize_actions(action, self.low, self.high)
 
 
 class SuccessInfo(gymnasium.Wrapper):
