@@ -72,7 +72,8 @@ def to_markdown(result):
         f"# Learning quality ({result['profile']})",
         "",
         f"- dataset: `{result['dataset']}`; budget: {result['config']}",
-        f"- machine: {result['machine']}; wall time {result['wall_minutes']:.0f} min",
+        f"- machine: {result['machine']}; wall time of this invocation {result['wall_minutes']:.0f} min "
+        "(runs finished earlier are read, not rerun)",
         f"- command: `{result['command']}`",
         "",
         "| variant | final success (%) | per seed | median steps/s per run |",
