@@ -78,8 +78,10 @@ def test_run_dir_that_is_a_file(data_dir, tmp_path, capsys):
     not_dir = tmp_path / "taken"
     not_dir.write_text("x")
     assert main(["train", str(npz), "--run-dir", str(not_dir), "--data-dir", str(data_dir), *TINY, "--steps", "1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("torchrl-pql: error:") and "taken" in err and "\n" not in err
+    # Library warnings (gymnasium's) may precede it on stderr; the error itself is one line.
+    stderr = capsys.readouterr().err
+    err = [line for line in stderr.splitlines() if line.startswith("torchrl-pql:")]
+    assert "Traceback" not in stderr and len(err) == 1 and err[0].startswith("torchrl-pql: error:") and "taken" in err[0]
 
 
 def test_unknown_flag_and_unreadable_data_dir(tmp_path):

@@ -20,7 +20,7 @@ import sys
 from torchrl_pql.data.datasets import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.loss import VARIANTS
-from torchrl_pql.presets import PQL_DEFAULTS, task_preset
+from torchrl_pql.presets import task_preset
 
 # The embedded default: a small real experiment on 2 CPU cores (about 14 minutes measured).
 QUICKSTART_ENV = "cube-single"
@@ -163,7 +163,7 @@ def cmd_train(args) -> int:
         dataset_spec = args.dataset
     dataset = load_dataset(dataset_spec, data_dir=data_dir, task=explicit.get("task"))
     print(dataset.summary(), flush=True)
-    values = dict(PQL_DEFAULTS)
+    values: dict = {}
     if not args.no_preset:
         values.update(task_preset(dataset.name))
     if quickstart:

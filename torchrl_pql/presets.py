@@ -9,8 +9,7 @@ from __future__ import annotations
 
 from fnmatch import fnmatch
 
-# PQL's own settings (paper Table 7 and section 5): lambda = 0.015, Beta(3, 3).
-PQL_DEFAULTS = {"jacobian_weight": 0.015, "beta_alpha": 3.0}
+# PQL's own settings (lambda = 0.015, Beta(3, 3); paper Table 7) are TrainConfig's defaults.
 
 TASK_PRESETS: list[tuple[str, dict]] = [
     # OGBench (FQL README)
