@@ -1,3 +1,4 @@
+import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -13,7 +14,7 @@ def test_paper_defaults():
     assert [m.out_features for m in linears] == [512, 512, 512, 512, 5]
     assert linears[0].in_features == 28 + 5 + 1
     gelus = [m for m in flow.module.velocity_network if isinstance(m, nn.GELU)]
-    assert len(gelus) == 4 and gelus[0].approximate == "tanh"  # flax's nn.gelu default, as in FQL
+    assert len(gelus) == 4 and gelus[0].approximate == "none"  # exact GELU: faster on CPU than tanh
     critic_layers = list(critics[0].module.network)
     # LayerNorm follows the activation of every hidden layer.
     assert [type(m) for m in critic_layers[:3]] == [nn.Linear, nn.GELU, nn.LayerNorm]
@@ -34,3 +35,14 @@ def test_modules_run_on_tensordicts():
     assert action.shape == (3, 2) and action.abs().max() <= 1
     td["action"] = action
     assert critics[1](td)["state_action_value"].shape == (3, 1)
+
+
+def test_activation_choice():
+    flow, actor, critics = make_pql_networks(4, 2, hidden_sizes=[8], activation="gelu_tanh")
+    for net in (flow.module.velocity_network, actor.module.network, critics[0].module.network):
+        assert [m.approximate for m in net if isinstance(m, nn.GELU)] == ["tanh"]  # FQL's flax function
+    x = torch.linspace(-6, 6, 10_001)
+    gap = (nn.GELU()(x) - nn.GELU(approximate="tanh")(x)).abs().max()
+    assert 1e-4 < gap < 5e-4  # the documented difference between the two
+    with pytest.raises(ValueError, match="activation.*relu"):
+        make_pql_networks(4, 2, activation="relu")

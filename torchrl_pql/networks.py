@@ -10,6 +10,12 @@ from torch import nn
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 
 PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
+# "gelu" is the exact (erf) GELU; "gelu_tanh" its tanh approximation, flax's default and
+# so FQL's exact function. They differ by at most 4.7e-4, but PyTorch's CPU kernel for the
+# tanh form is 1.9x slower (forward and backward; 3.4x forward only), which made a whole
+# update 15-18% slower at [256, 256] on this project's CPU machine (the "tanh GELU" rows of
+# benchmarks/results/speed-*.md).
+ACTIVATIONS = {"gelu": lambda: nn.GELU(), "gelu_tanh": lambda: nn.GELU(approximate="tanh")}
 
 
 def mlp(
@@ -18,17 +24,21 @@ def mlp(
     hidden_sizes: Sequence[int] = PAPER_HIDDEN_SIZES,
     *,
     layer_norm: bool = False,
+    activation: str = "gelu",
 ) -> nn.Sequential:
     """GELU MLP with Glorot-uniform kernels and zero biases, as in FQL.
 
-    GELU is the tanh approximation and LayerNorm's epsilon 1e-6, flax's
-    defaults, which FQL uses. With ``layer_norm`` a LayerNorm follows the
-    activation of every hidden layer (FQL's critic).
+    LayerNorm's epsilon is 1e-6, flax's default, which FQL uses. With
+    ``layer_norm`` a LayerNorm follows the activation of every hidden layer
+    (FQL's critic). ``activation`` is ``"gelu"`` (exact) or ``"gelu_tanh"``
+    (FQL's flax function; slower on CPU, see ``ACTIVATIONS``).
     """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
     layers: list[nn.Module] = []
     width = in_features
     for size in hidden_sizes:
-        layers += [nn.Linear(width, size), nn.GELU(approximate="tanh")]
+        layers += [nn.Linear(width, size), ACTIVATIONS[activation]()]
         if layer_norm:
             layers.append(nn.LayerNorm(size, eps=1e-6))
         width = size
@@ -61,6 +71,7 @@ def make_pql_networks(
     num_flow_steps: int = 10,
     critic_layer_norm: bool = True,
     actor_layer_norm: bool = False,
+    activation: str = "gelu",
     observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
     device: torch.device | str | None = None,
@@ -70,7 +81,8 @@ def make_pql_networks(
     Defaults follow the paper's Table 7 and FQL: GELU MLPs of
     ``[512, 512, 512, 512]``, Glorot-uniform init, LayerNorm in the critic,
     2 independently initialised critics, 10 Euler steps. Time enters the
-    velocity field as a raw scalar concatenated with ``(s, a_t)``.
+    velocity field as a raw scalar concatenated with ``(s, a_t)``. GELU is the
+    exact one by default; ``activation="gelu_tanh"`` gives FQL's tanh form.
 
     Returns:
         ``(flow_policy, actor_network, critics)``; ``critics`` is a list of
@@ -80,21 +92,21 @@ def make_pql_networks(
         raise ValueError(f"observation_dim and action_dim must be >= 1, got {observation_dim}, {action_dim}")
     critic_hidden_sizes = hidden_sizes if critic_hidden_sizes is None else critic_hidden_sizes
     flow_policy = FlowMatchingPolicy(
-        mlp(observation_dim + action_dim + 1, action_dim, hidden_sizes, layer_norm=actor_layer_norm),
+        mlp(observation_dim + action_dim + 1, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
         action_dim,
         num_flow_steps,
         in_keys=[observation_key],
         out_keys=[action_key],
     )
     actor_network = OneStepPolicy(
-        mlp(observation_dim + action_dim, action_dim, hidden_sizes, layer_norm=actor_layer_norm),
+        mlp(observation_dim + action_dim, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
         action_dim,
         in_keys=[observation_key],
         out_keys=[action_key],
     )
     critics = [
         TensorDictModule(
-            ConcatMLP(mlp(observation_dim + action_dim, 1, critic_hidden_sizes, layer_norm=critic_layer_norm)),
+            ConcatMLP(mlp(observation_dim + action_dim, 1, critic_hidden_sizes, layer_norm=critic_layer_norm, activation=activation)),
             in_keys=[observation_key, action_key],
             out_keys=["state_action_value"],
         )
