@@ -108,6 +108,11 @@ def test_linear_field_has_known_norm():
         ({"penalty": "bogus"}, "penalty"),
         ({"time": "bogus"}, "time"),
         ({"penalty": "divergence", "num_probes": 1}, "num_probes >= 2"),
+        ({"batch_fraction": 0.0}, "batch_fraction"),
+        ({"batch_fraction": 1.5}, "batch_fraction"),
+        ({"batch_fraction": True}, "batch_fraction"),
+        ({"batch_fraction": 0.5, "time": "shared"}, "time='uniform'"),
+        ({"per_coordinate": 1}, "per_coordinate"),
     ],
 )
 def test_invalid_parameters(kwargs, match):
@@ -120,3 +125,13 @@ def test_wrong_shapes_are_named():
         JacobianRegularizer().penalty_per_sample(lambda x: x, torch.randn(3))
     with pytest.raises(ValueError, match="fn must map"):
         JacobianRegularizer().penalty_per_sample(lambda x: x[:, :1], torch.randn(3, 2))
+
+
+def test_spread_keeps_mean_and_sum():
+    reg = JacobianRegularizer(batch_fraction=0.25)
+    assert reg.subbatch_size(16) == 4 and reg.subbatch_size(3) == 1 and reg.subbatch_size(1) == 1
+    part = torch.tensor([1.0, 2.0, 3.0, 6.0])
+    full = reg.spread(part, 16)
+    assert full.shape == (16,) and (full[4:] == 0).all()
+    assert torch.isclose(full.mean(), part.mean()) and torch.isclose(full.sum(), 16 * part.mean())
+    assert reg.spread(part, 4) is part

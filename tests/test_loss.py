@@ -58,7 +58,8 @@ def test_outputs_and_diagnostics(networks, batch):
         assert out[key].shape == () and torch.isfinite(out[key]), key
     for key in ["jacobian_norm_sq", "time_weight", "distillation_loss", "q_loss", "target_value"]:
         assert not out[key].requires_grad, key
-    torch.testing.assert_close(out["loss_pde"], 0.015 * out["jacobian_norm_sq"])
+    # lambda weighs the penalty's mean over the action coordinates, as the flow loss averages them.
+    torch.testing.assert_close(out["loss_pde"], 0.015 * out["jacobian_norm_sq"] / ACT)
 
 
 def test_matches_fql_when_both_pieces_are_off(networks, batch):
@@ -250,3 +251,48 @@ def test_torch_compile_runs_pql(networks, batch):
     assert torch.isfinite(total)
     total.backward()
     assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)
+
+
+def test_jacobian_batch_fraction_uses_the_first_rows(networks, batch):
+    loss = PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=0.25, reduction="none")
+    loss.make_value_estimator(gamma=0.99)
+
+    def pde(td):
+        torch.manual_seed(1)
+        return loss(td.clone())["loss_pde"]
+
+    base = pde(batch)
+    assert base.shape == (16,) and (base[4:] == 0).all() and (base[:4] > 0).all()
+    later, first = batch.clone(), batch.clone()
+    later["observation"][10] += 1.0
+    first["observation"][0] += 1.0
+    assert torch.equal(pde(later), base)  # a row outside the sub-batch does not count
+    assert not torch.equal(pde(first), base)
+    total = PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=0.25)(batch.clone())
+    total["loss_pde"].backward()
+    assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)
+
+
+def test_jacobian_batch_fraction_is_unbiased(networks):
+    # Over random batch orders (a replay buffer's), the sub-batch estimate's mean
+    # equals the full-batch estimate's: a z-test on the difference of the means.
+    torch.manual_seed(0)
+    td = make_batch(batch=16)
+    losses = {f: PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=f) for f in (1.0, 0.25)}
+    draws = {f: [] for f in losses}
+    with torch.no_grad():
+        for _ in range(1500):
+            for f, loss in losses.items():
+                draws[f].append(loss.flow_loss(td[torch.randperm(16)])[1])
+    full, part = (torch.stack(draws[f]) for f in (1.0, 0.25))
+    se = (full.var() / len(full) + part.var() / len(part)).sqrt()
+    assert ((part.mean() - full.mean()) / se).abs() < 4
+    assert part.var() > full.var()  # the price: a noisier estimate
+
+
+def test_full_norm_penalty_option(networks, batch):
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(per_coordinate=False))
+    out = loss(batch.clone())
+    torch.testing.assert_close(out["loss_pde"], 0.015 * out["jacobian_norm_sq"])
+    assert JacobianRegularizer(0.02).loss_weight(4) == 0.005
+    assert JacobianRegularizer(0.02, per_coordinate=False).loss_weight(4) == 0.02

@@ -24,6 +24,8 @@ class PQLLossConfig(FQLLossConfig):
     estimator: str = "hutchinson"
     probe: str = "gaussian"
     regularizer_time: str = "uniform"
+    jacobian_batch_fraction: float = 1.0
+    jacobian_per_coordinate: bool = True
     beta_alpha: float = 3.0
     beta_beta: float | None = None
     weighting: str = "paper"

@@ -45,6 +45,24 @@ class JacobianRegularizer(nn.Module):
             trajectory"); ``"shared"`` reuses the flow loss's Beta-sampled
             interpolant (Algorithm 1) and fuses the JVP with the flow loss's
             forward pass. Defaults to ``"uniform"``.
+        batch_fraction (float, optional): the share of the batch on which the
+            penalty is estimated (``time="uniform"`` only). The first
+            ``ceil(batch_fraction * B)`` rows are used (a replay buffer's batch
+            is already in random order) and their penalties are scaled by
+            ``B / k`` in a vector of ``B`` that is zero elsewhere, so its mean
+            (and sum) stays an unbiased estimate of the full batch's, at a
+            ``batch_fraction`` share of the JVP's cost and a higher variance.
+            Defaults to 1.0 (the whole batch, as in the paper).
+        per_coordinate (bool, optional): divide the penalty by the action
+            dimension ``d`` in the loss, i.e. penalise the mean over the ``d``
+            coordinates of ``J z`` squared. FQL's flow loss (which PQL's
+            ``E ||u - (a_1 - a_0)||^2`` becomes in code) is a mean over the
+            action coordinates, not the sum of eq. 10; averaging the penalty
+            the same way keeps eq. 10's ratio ``lambda`` between the two
+            terms. With ``False`` the full ``||J||_F^2`` is weighted by
+            ``lambda`` against the coordinate mean, a ``d`` times stronger
+            penalty. The ``jacobian_norm_sq`` diagnostic is ``||J||_F^2``
+            either way. Defaults to ``True``.
 
     The velocity function handed to :meth:`penalty_per_sample` must act on each
     row of its batch independently (no batch norm), as an MLP does.
@@ -58,6 +76,8 @@ class JacobianRegularizer(nn.Module):
         probe: str = "gaussian",
         penalty: str = "frobenius",
         time: str = "uniform",
+        batch_fraction: float = 1.0,
+        per_coordinate: bool = True,
     ) -> None:
         super().__init__()
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
@@ -77,6 +97,17 @@ class JacobianRegularizer(nn.Module):
                 "JacobianRegularizer: the unbiased Hutchinson estimate of the squared "
                 f"divergence needs num_probes >= 2, got {num_probes}"
             )
+        if isinstance(batch_fraction, bool) or not isinstance(batch_fraction, (int, float)) or not 0 < batch_fraction <= 1:
+            raise ValueError(f"JacobianRegularizer: batch_fraction must be in (0, 1], got {batch_fraction!r}")
+        if batch_fraction < 1 and time == "shared":
+            raise ValueError(
+                "JacobianRegularizer: batch_fraction < 1 needs time='uniform' (time='shared' fuses the "
+                "penalty with the flow loss's pass over the whole batch)"
+            )
+        if not isinstance(per_coordinate, bool):
+            raise ValueError(f"JacobianRegularizer: per_coordinate must be True or False, got {per_coordinate!r}")
+        self.per_coordinate = per_coordinate
+        self.batch_fraction = float(batch_fraction)
         self.weight = float(weight)
         self.num_probes = num_probes
         self.estimator = estimator
@@ -141,8 +172,25 @@ class JacobianRegularizer(nn.Module):
         """Per-sample estimate ``[B]`` of ``||d fn / d x||_F^2`` (or ``(tr J)^2``)."""
         return self.value_and_penalty(fn, x)[1]
 
+    def loss_weight(self, action_dim: int) -> float:
+        """The factor on the mean penalty in the loss: ``lambda``, or ``lambda / d``."""
+        return self.weight / action_dim if self.per_coordinate else self.weight
+
+    def subbatch_size(self, rows: int) -> int:
+        """How many of ``rows`` samples the penalty is estimated on (``batch_fraction``)."""
+        return min(rows, max(1, math.ceil(self.batch_fraction * rows)))
+
+    def spread(self, penalty: torch.Tensor, rows: int) -> torch.Tensor:
+        """Turns the penalties ``[k]`` of the first ``k`` rows into ``[rows]``:
+        scaled by ``rows / k``, zero elsewhere, so mean and sum stay unbiased."""
+        used = penalty.shape[0]
+        if used == rows:
+            return penalty
+        return torch.cat([penalty * (rows / used), penalty.new_zeros(rows - used)])
+
     def extra_repr(self) -> str:
         return (
             f"weight={self.weight}, num_probes={self.num_probes}, estimator={self.estimator!r}, "
-            f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}"
+            f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}, "
+            f"batch_fraction={self.batch_fraction}, per_coordinate={self.per_coordinate}"
         )

@@ -134,6 +134,8 @@ class PQLLoss(FQLLoss):
         estimator: str = "hutchinson",
         probe: str = "gaussian",
         regularizer_time: str = "uniform",
+        jacobian_batch_fraction: float = 1.0,
+        jacobian_per_coordinate: bool = True,
         beta_alpha: float = 3.0,
         beta_beta: float | None = None,
         weighting: str = "paper",
@@ -161,6 +163,8 @@ class PQLLoss(FQLLoss):
                 probe=probe,
                 penalty=spec["penalty"],
                 time=regularizer_time,
+                batch_fraction=jacobian_batch_fraction,
+                per_coordinate=jacobian_per_coordinate,
             )
         return cls(
             flow_policy,
@@ -186,7 +190,8 @@ class PQLLoss(FQLLoss):
 
         Returns:
             ``(loss_flow, loss_pde, metadata)``; ``loss_pde`` is ``None`` without
-            a regularizer. ``loss_pde`` already carries the weight ``lambda``.
+            a regularizer. ``loss_pde`` already carries the weight ``lambda`` (over
+            the action dimension with ``per_coordinate``, the default).
         """
         action = tensordict.get(self.tensor_keys.action)
         noise = torch.randn_like(action)
@@ -208,12 +213,16 @@ class PQLLoss(FQLLoss):
             else:
                 velocity = velocity_fn(flat)
             if regularizer is not None and regularizer.time == "uniform":
-                pde_noise = torch.randn_like(action)
-                pde_time = torch.rand_like(action[..., :1])
-                pde_td = flow_td.clone(False)
+                rows = flat.shape[0]
+                used = regularizer.subbatch_size(rows)  # the first rows only, if batch_fraction < 1
+                pde_action = action.reshape(rows, -1)[:used]
+                pde_noise = torch.randn_like(pde_action)
+                pde_time = torch.rand_like(pde_action[..., :1])
+                pde_td = flow_td.reshape(rows)[:used] if used < rows else flow_td.clone(False).reshape(rows)
                 pde_td.set(self.time_key, pde_time)
-                pde_point = ((1 - pde_time) * pde_noise + pde_time * action).reshape(-1, action.shape[-1])
-                penalty = regularizer.penalty_per_sample(self._velocity_fn(pde_td, action.shape), pde_point)
+                pde_point = (1 - pde_time) * pde_noise + pde_time * pde_action
+                penalty = regularizer.penalty_per_sample(self._velocity_fn(pde_td, pde_action.shape), pde_point)
+                penalty = regularizer.spread(penalty, rows)
         velocity = velocity.reshape(action.shape)
         error = (velocity - (action - noise)).square().mean(-1)
         metadata = {}
@@ -226,7 +235,7 @@ class PQLLoss(FQLLoss):
         if penalty is not None:
             penalty = penalty.reshape(batch_shape)
             metadata["jacobian_norm_sq"] = penalty.detach().mean()
-            loss_pde = regularizer.weight * self.reduce_loss(penalty, tensordict)
+            loss_pde = regularizer.loss_weight(action.shape[-1]) * self.reduce_loss(penalty, tensordict)
         return loss_flow, loss_pde, metadata
 
     def _check_input(self, tensordict: TensorDictBase) -> None:
