@@ -8,6 +8,7 @@ they share the machine's state; the figure quoted is the median over rounds.
     python benchmarks/speed.py --profile quick       # cube-single shapes only
     python benchmarks/speed.py --compile             # also torch.compile'd losses
     python benchmarks/speed.py --device cuda         # on a GPU
+    python benchmarks/speed.py --jax                 # also FQL in JAX (benchmarks/jax_fql.py)
 
 Writes ``benchmarks/results/speed-<profile>.json`` and ``.md``.
 """
@@ -19,6 +20,7 @@ import json
 import pathlib
 import platform
 import statistics
+import sys
 import time
 
 import tensordict
@@ -38,14 +40,20 @@ SETTINGS = {
     "pql no regularizer": dict(jacobian_regularizer=None),
     "pql hutchinson 1 uniform (default)": dict(),
     "pql hutchinson 1 shared": dict(jacobian_regularizer=JacobianRegularizer(time="shared")),
+    "pql hutchinson 1, 1/4 of the batch": dict(jacobian_regularizer=JacobianRegularizer(batch_fraction=0.25)),
     "pql hutchinson 2": dict(jacobian_regularizer=JacobianRegularizer(num_probes=2)),
     "pql hutchinson 4": dict(jacobian_regularizer=JacobianRegularizer(num_probes=4)),
     "pql exact": dict(jacobian_regularizer=JacobianRegularizer(estimator="exact")),
     "pql divergence (2 probes)": dict(jacobian_regularizer=JacobianRegularizer(penalty="divergence", num_probes=2)),
+    # FQL's own activation (flax's tanh GELU) instead of the exact GELU our networks use.
+    "fql (torchrl FQLLoss), tanh GELU": dict(loss="fql", activation="gelu_tanh"),
+    "pql default, tanh GELU": dict(activation="gelu_tanh"),
 }
+COMPILE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]
+QUICK_SETTINGS = [*COMPILE_SETTINGS, "pql hutchinson 1, 1/4 of the batch", "fql (torchrl FQLLoss), tanh GELU", "pql default, tanh GELU"]
 PROFILES = {
     # (size, shape, batch, settings)
-    "quick": [("cpu", "cube-single", 256, None), ("paper", "cube-single", 256, None)],
+    "quick": [("cpu", "cube-single", 256, QUICK_SETTINGS), ("paper", "cube-single", 256, QUICK_SETTINGS)],
     "default": [
         ("paper", "cube-single", 256, None),
         ("cpu", "cube-single", 256, None),
@@ -75,8 +83,10 @@ def make_batch(batch, obs, act, device):
 class Contender:
     def __init__(self, name, setting, hidden, obs, act, device, compile_loss):
         torch.manual_seed(0)
-        nets = make_pql_networks(obs, act, hidden_sizes=hidden, device=device)
-        if setting is None:
+        setting = {"loss": "fql"} if setting is None else dict(setting)
+        fql = setting.pop("loss", None) == "fql"
+        nets = make_pql_networks(obs, act, hidden_sizes=hidden, activation=setting.pop("activation", "gelu"), device=device)
+        if fql:
             self.loss = FQLLoss(*nets, alpha=300.0)
         else:
             self.loss = PQLLoss(*nets, alpha=300.0, time_sampler=BetaTimeSampler(3.0), **setting)
@@ -98,6 +108,31 @@ class Contender:
         with FlopCount() as counter:
             self.step(batch)
         return counter.total
+
+
+JAX_FQL = "jax fql (jax_fql.py, XLA jit)"
+
+
+class JaxContender:
+    """FQL's update in JAX (benchmarks/jax_fql.py), the stand-in for the reference JAX FQL.
+
+    Its FLOP figure is XLA's own count (all ops), not the matmul count used for the others.
+    """
+
+    def __init__(self, hidden, obs, act, batch_size):
+        import jax
+
+        from jax_fql import compile_fql
+
+        self.name, self._jax = JAX_FQL, jax
+        self.update, self.state, self.batch, self.gflop, _ = compile_fql(hidden, obs, act, batch_size)
+
+    def step(self, batch):
+        self.state, info = self.update(self.state, self.batch)
+        self._jax.block_until_ready(self.state)
+
+    def flops(self, batch):
+        return self.gflop
 
 
 class FlopCount(TorchDispatchMode):
@@ -137,13 +172,15 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-COMPILE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]
 
 
 def run_case(size, shape, batch_size, names, args):
     obs, act = SHAPES[shape]
     names = names or (COMPILE_SETTINGS if args.compile else list(SETTINGS))
     contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile) for n in names]
+    if args.jax:
+        contenders.append(JaxContender(SIZES[size], obs, act, batch_size))
+        names = [*names, JAX_FQL]
     batch = make_batch(batch_size, obs, act, args.device)
     for c in contenders:  # warm-up (and compilation)
         for _ in range(args.warmup):
@@ -157,7 +194,7 @@ def run_case(size, shape, batch_size, names, args):
                 c.step(batch)
             sync(args.device)
             per_round[c.name].append((time.perf_counter() - start) / args.steps)
-    flops = {c.name: c.flops(batch) for c in contenders} if args.device == "cpu" and not args.compile else {}
+    flops = {c.name: c.flops(batch) for c in contenders if args.device == "cpu" and (not args.compile or c.name == JAX_FQL)}
     base = statistics.median(per_round[names[0]])
     rows = []
     for name in names:
@@ -205,10 +242,15 @@ def main():
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--jax", action="store_true", help="also time FQL in JAX (needs jax; CPU only)")
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.jax:
+        if args.device != "cpu":
+            parser.error("--jax times JAX on the CPU only; drop --device or --jax")
+        sys.path.insert(0, str(pathlib.Path(__file__).parent))
     rows = []
     for size, shape, batch, names in PROFILES[args.profile]:
         case = run_case(size, shape, batch, names, args)
@@ -217,7 +259,7 @@ def main():
             print(f"{size:>5} {shape:>11} b{batch:<5} {r['setting']:<36} {r['ms_per_step']:8.1f} ms  {r['steps_per_s']:6.1f}/s  x{r['ratio_to_fql']:.2f}", flush=True)
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or platform.machine()
     result = {
-        "profile": args.profile + ("-compile" if args.compile else "") + ("" if args.device == "cpu" else f"-{args.device}"),
+        "profile": args.profile + ("-compile" if args.compile else "") + ("-jax" if args.jax else "") + ("" if args.device == "cpu" else f"-{args.device}"),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {device_name}, {torch.get_num_threads()} threads",
         "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
