@@ -28,9 +28,13 @@ from torchrl_pql.data.datasets import default_data_dir
 
 PROFILES = {
     # the paper's networks and steps (Table 7), for a GPU
-    "paper": {"hidden_sizes": [512, 512, 512, 512], "steps": 1_000_000, "eval_interval": 100_000, "eval_episodes": 50},
-    # CPU: 12 runs finish in about two hours on 2 cores
-    "cpu": {"hidden_sizes": [256, 256], "steps": 20_000, "eval_interval": 5_000, "eval_episodes": 25},
+    "paper": {"hidden_sizes": [512, 512, 512, 512], "steps": 1_000_000, "eval_interval": 100_000, "eval_episodes": 50,
+              "activation": "gelu"},
+    # CPU: 12 runs finish in about two hours on 2 cores. FQL's tanh GELU, with which the
+    # FQL and PQL-PDE runs were made (before the exact GELU became the default; the two differ
+    # by at most 4.7e-4), so that all runs of the table share it.
+    "cpu": {"hidden_sizes": [256, 256], "steps": 20_000, "eval_interval": 5_000, "eval_episodes": 25,
+            "activation": "gelu_tanh"},
 }
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
@@ -43,6 +47,7 @@ def run_one(variant, seed, args, profile, threads, runs_dir):
         sys.executable, "-m", "torchrl_pql.cli", "train", args.dataset, "--variant", variant, "--seed", str(seed),
         "--steps", str(profile["steps"]), "--eval-interval", str(profile["eval_interval"]),
         "--eval-episodes", str(profile["eval_episodes"]), "--hidden-sizes", *map(str, profile["hidden_sizes"]),
+        "--activation", profile["activation"],
         "--checkpoint-interval", str(profile["eval_interval"]), "--log-interval", "500",
         "--run-dir", str(run_dir), "--threads", str(threads), "--device", args.device, "--no-progress", "--resume",
         *(["--data-dir", args.data_dir] if args.data_dir else []),
@@ -124,6 +129,7 @@ def main():
     parser.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--workers", type=int, default=2, help="runs in parallel")
+    parser.add_argument("--threads", type=int, default=None, help="threads per run (default: cores / workers)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
@@ -131,7 +137,7 @@ def main():
     profile = PROFILES[args.profile]
     data_dir = pathlib.Path(args.data_dir) if args.data_dir else default_data_dir()
     runs_dir = data_dir / "runs" / f"scores-{args.profile}"
-    threads = max(1, (os.cpu_count() or 1) // args.workers) if args.device == "cpu" else 1
+    threads = args.threads or (max(1, (os.cpu_count() or 1) // args.workers) if args.device == "cpu" else 1)
     start = time.time()
     jobs = [(v, s) for s in args.seeds for v in args.variants]
     with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:

@@ -41,6 +41,22 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
     assert result["step"] == 8 and 0 <= result["success"] <= 100
 
 
+def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
+    # `torchrl-pql train` with no dataset: generates (here: reuses the cached file) the
+    # quick-start dataset and trains with QUICKSTART's settings, which explicit flags override.
+    import torchrl_pql.cli as cli
+
+    monkeypatch.setattr(cli, "QUICKSTART_EPISODES", 2)
+    run = tmp_path / "default"
+    argv = ["train", "--data-dir", str(data_dir), "--run-dir", str(run), "--steps", "2", *TINY, "--eval-episodes", "0"]
+    assert main(argv) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["dataset"].endswith("ogbench/cube-single-play-2ep-v0.npz")
+    assert config["eval_interval"] == cli.QUICKSTART["eval_interval"] and config["steps"] == 2
+    assert config["hidden_sizes"] == [16, 16] and config["alpha"] == 300.0
+    assert "metrics" in capsys.readouterr().out
+
+
 def test_minari_train_and_eval(tmp_path, capsys):
     create_minari_dataset(
         tmp_path / "minari", "pqlcli/pendulum/random-v0", episodes=4, steps=30, ref_min_score=-300.0, ref_max_score=-100.0

@@ -22,15 +22,19 @@ from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.loss import VARIANTS
 from torchrl_pql.presets import task_preset
 
-# The embedded default: a small real experiment on 2 CPU cores (about 14 minutes measured).
+# The embedded default: a real experiment sized for 2 CPU cores. cube-single does not learn
+# from smaller datasets or in fewer steps (README, "What the first command does"): with 100, 200,
+# 300 or 500 episodes, success stayed at 0-4% up to 25-30k steps. So it uses the official-size
+# dataset (generated once, then cached; it is the one `ogbench:cube-single-play-...` names) and
+# 40k steps.
 QUICKSTART_ENV = "cube-single"
-QUICKSTART_EPISODES = 100
+QUICKSTART_EPISODES = DEFAULT_EPISODES
 QUICKSTART = {
     "hidden_sizes": (256, 256),
-    "steps": 25_000,
-    "eval_interval": 5_000,
+    "steps": 40_000,
+    "eval_interval": 10_000,
     "eval_episodes": 25,
-    "checkpoint_interval": 5_000,
+    "checkpoint_interval": 10_000,
     "log_interval": 500,
 }
 
@@ -39,10 +43,13 @@ _HELP = {
     "steps": "gradient steps",
     "optimizer": "adamw (the paper) or adam (FQL)",
     "hidden_sizes": "MLP widths of every network",
+    "activation": "gelu (exact, default) or gelu_tanh (FQL's; slower on CPU)",
     "alpha": "distillation weight (FQL's per-task value by preset)",
     "jacobian_weight": "lambda of the Jacobian penalty",
     "num_probes": "Hutchinson probes (default 1; 2 for divergence)",
     "regularizer_time": "uniform (section 4.2) or shared (Algorithm 1)",
+    "jacobian_per_coordinate": "penalty averaged over action coordinates like the flow loss (default; --no-... for the full norm)",
+    "jacobian_batch_fraction": "share of the batch the penalty is estimated on (1 = all; <1 is faster)",
     "beta_alpha": "Beta(a, a) time sampling parameter",
     "task": "OGBench evaluation task 1-5 (default: the dataset's)",
     "logger": "csv, wandb (offline without a network), tensorboard or none",

@@ -17,10 +17,11 @@ import numpy as np
 import torch
 from torchrl.objectives import SoftUpdate
 
+from torchrl_pql.configs import make_pql_loss
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import evaluate
 from torchrl_pql.loss import PQLLoss, VARIANTS
-from torchrl_pql.networks import make_pql_networks
+from torchrl_pql.networks import ACTIVATIONS, make_pql_networks
 
 
 @dataclasses.dataclass
@@ -38,6 +39,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     batch_size: int = 256
     hidden_sizes: tuple[int, ...] = (512, 512, 512, 512)
+    activation: str = "gelu"  # exact GELU; "gelu_tanh" is FQL's (slower on CPU)
     tau: float = 0.005
     discount: float = 0.99
     # FQL
@@ -52,6 +54,8 @@ class TrainConfig:
     estimator: str = "hutchinson"
     probe: str = "gaussian"
     regularizer_time: str = "uniform"
+    jacobian_batch_fraction: float = 1.0
+    jacobian_per_coordinate: bool = True
     beta_alpha: float = 3.0
     weighting: str = "paper"
     # evaluation, logging, checkpoints
@@ -71,6 +75,8 @@ class TrainConfig:
         for name in ("steps", "batch_size", "eval_episodes", "log_interval", "checkpoint_interval", "eval_interval"):
             if getattr(self, name) < (0 if name in ("eval_episodes",) else 1):
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if self.optimizer not in ("adam", "adamw"):
             raise ValueError(f"optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
         if self.logger not in ("csv", "wandb", "tensorboard", "none"):
@@ -96,15 +102,17 @@ def build_loss(cfg: TrainConfig, dataset: OfflineDataset) -> PQLLoss:
         dataset.observation_dim,
         dataset.action_dim,
         hidden_sizes=cfg.hidden_sizes,
+        activation=cfg.activation,
         num_qvalue_nets=cfg.num_qvalue_nets,
         num_flow_steps=cfg.flow_steps,
         device=cfg.device,
     )
-    loss = PQLLoss.from_variant(
-        cfg.variant,
-        flow,
-        actor,
-        critics,
+    return make_pql_loss(
+        variant=cfg.variant,
+        gamma=cfg.discount,
+        flow_policy=flow,
+        actor_network=actor,
+        qvalue_network=critics,
         num_qvalue_nets=cfg.num_qvalue_nets,
         alpha=cfg.alpha,
         q_aggregation=cfg.q_aggregation,
@@ -114,11 +122,11 @@ def build_loss(cfg: TrainConfig, dataset: OfflineDataset) -> PQLLoss:
         estimator=cfg.estimator,
         probe=cfg.probe,
         regularizer_time=cfg.regularizer_time,
+        jacobian_batch_fraction=cfg.jacobian_batch_fraction,
+        jacobian_per_coordinate=cfg.jacobian_per_coordinate,
         beta_alpha=cfg.beta_alpha,
         weighting=cfg.weighting,
     )
-    loss.make_value_estimator(gamma=cfg.discount)
-    return loss
 
 
 def build_optimizer(cfg: TrainConfig, loss: PQLLoss) -> torch.optim.Optimizer:
