@@ -4,7 +4,7 @@ One full update = loss forward, backward, optimizer step and target update.
 Contenders are timed in alternation (round-robin, a few steps each) so that
 they share the machine's state; the figure quoted is the median over rounds.
 
-    python benchmarks/speed.py                       # the default grid (about 15 min on 2 cores)
+    python benchmarks/speed.py                       # the default grid (about 4 min on 2 cores)
     python benchmarks/speed.py --profile quick       # cube-single shapes only
     python benchmarks/speed.py --compile             # also torch.compile'd losses
     python benchmarks/speed.py --device cuda         # on a GPU
