@@ -172,8 +172,6 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-
-
 def run_case(size, shape, batch_size, names, args):
     obs, act = SHAPES[shape]
     names = names or (COMPILE_SETTINGS if args.compile else list(SETTINGS))

@@ -1,6 +1,6 @@
 """``torchrl-pql``: train, evaluate and generate data from one command.
 
-    torchrl-pql train                                   # the embedded default (CPU, ~14 min)
+    torchrl-pql train                                   # the embedded default (CPU, ~31 min; 16 cached)
     torchrl-pql train ogbench:cube-single-play-singletask-task2-v0 --variant pql
     torchrl-pql train minari:D4RL/pen/human-v2 --steps 500000 --device cuda
     torchrl-pql eval RUN_DIR --episodes 50

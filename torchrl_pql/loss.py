@@ -218,7 +218,7 @@ class PQLLoss(FQLLoss):
                 pde_action = action.reshape(rows, -1)[:used]
                 pde_noise = torch.randn_like(pde_action)
                 pde_time = torch.rand_like(pde_action[..., :1])
-                pde_td = flow_td.reshape(rows)[:used] if used < rows else flow_td.clone(False).reshape(rows)
+                pde_td = flow_td.reshape(rows)[:used]  # indexing makes a new TensorDict: flow_td is untouched
                 pde_td.set(self.time_key, pde_time)
                 pde_point = (1 - pde_time) * pde_noise + pde_time * pde_action
                 penalty = regularizer.penalty_per_sample(self._velocity_fn(pde_td, pde_action.shape), pde_point)

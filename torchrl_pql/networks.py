@@ -1,6 +1,7 @@
 """Networks with the paper's (Table 7) and FQL's defaults, as TorchRL modules."""
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import torch
@@ -12,10 +13,10 @@ from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
 # "gelu" is the exact (erf) GELU; "gelu_tanh" its tanh approximation, flax's default and
 # so FQL's exact function. They differ by at most 4.7e-4, but PyTorch's CPU kernel for the
-# tanh form is 1.9x slower (forward and backward; 3.4x forward only), which made a whole
-# update 15-18% slower at [256, 256] on this project's CPU machine (the "tanh GELU" rows of
-# benchmarks/results/speed-*.md).
-ACTIVATIONS = {"gelu": lambda: nn.GELU(), "gelu_tanh": lambda: nn.GELU(approximate="tanh")}
+# tanh form is 1.9x slower (forward and backward; 3.4x forward only), which cost PQL's update
+# 4-19% of its steps/s on this project's CPU machine (the "tanh GELU" rows of
+# benchmarks/results/speed-*-jax.md).
+ACTIVATIONS = {"gelu": nn.GELU, "gelu_tanh": functools.partial(nn.GELU, approximate="tanh")}
 
 
 def mlp(
