@@ -92,7 +92,8 @@ class Contender:
             self.loss = PQLLoss(*nets, alpha=300.0, time_sampler=BetaTimeSampler(3.0), **setting)
         self.loss.make_value_estimator(gamma=0.99)
         self.name = name
-        self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4)
+        # The fused kernel, as the training loop uses (torchrl_pql.train.build_optimizer).
+        self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4, fused=True)
         self.updater = SoftUpdate(self.loss, tau=0.005)
         self.forward = torch.compile(self.loss) if compile_loss else self.loss
 
@@ -218,6 +219,7 @@ def to_markdown(result):
         f"- {result['rounds']} alternating rounds of {result['steps']} steps; medians; "
         f"compile {'on' if result['compile'] else 'off'}; device {result['device']}; threads {result['threads']}",
         f"- large float32 matmul: {result['matmul_gflops']:.0f} GFLOP/s",
+        "- every torch contender: Adam (fused kernel), SoftUpdate(tau=0.005), batch from memory",
         "",
         "| size | obs/act | batch | setting | ms/step | steps/s | x FQLLoss | GFLOP/step | % of matmul peak |",
         "|---|---|---|---|---:|---:|---:|---:|---:|",

@@ -54,6 +54,7 @@ def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
     assert config["dataset"].endswith("ogbench/cube-single-play-2ep-v0.npz")
     assert config["eval_interval"] == cli.QUICKSTART["eval_interval"] and config["steps"] == 2
     assert config["hidden_sizes"] == [16, 16] and config["alpha"] == 300.0
+    assert config["compile"] is True  # the default trains a torch.compile'd loss
     assert "metrics" in capsys.readouterr().out
 
 

@@ -135,3 +135,55 @@ def test_spread_keeps_mean_and_sum():
     assert full.shape == (16,) and (full[4:] == 0).all()
     assert torch.isclose(full.mean(), part.mean()) and torch.isclose(full.sum(), 16 * part.mean())
     assert reg.spread(part, 4) is part
+
+
+@pytest.mark.parametrize("approximate", ["none", "tanh"])
+@pytest.mark.parametrize("probes", [1, 3])
+def test_mlp_jvp_equals_torch_func_jvp(approximate, probes):
+    from torch.func import jvp
+
+    from torchrl_pql.jacobian import mlp_jvp, supports_mlp_jvp
+
+    torch.manual_seed(0)
+    obs, d, rows = 6, 4, 10
+    net = nn.Sequential(
+        nn.Linear(obs + d + 1, 32), nn.GELU(approximate), nn.Linear(32, 32), nn.GELU(approximate), nn.Linear(32, d)
+    )
+    assert supports_mlp_jvp(net)
+    s, a, t = torch.randn(rows, obs), torch.randn(rows, d), torch.rand(rows, 1)
+    z = torch.randn(probes, rows, d)
+    fn = lambda x: net(torch.cat([s, x, t], -1))
+    value, jz = mlp_jvp(net, torch.cat([s, a, t], -1), z, slice(obs, obs + d))
+    expected = torch.stack([jvp(fn, (a,), (zk,))[1] for zk in z])
+    torch.testing.assert_close(value, fn(a))
+    torch.testing.assert_close(jz, expected)
+    grads = torch.autograd.grad(jz.square().sum() + value.sum(), list(net.parameters()))
+    expected_value, _ = jvp(fn, (a,), (z[0],))
+    reference = torch.autograd.grad(expected.square().sum() + expected_value.sum(), list(net.parameters()))
+    for got, want in zip(grads, reference):
+        torch.testing.assert_close(got, want)
+
+
+def test_mlp_jvp_declines_other_layers():
+    from torchrl_pql.jacobian import supports_mlp_jvp
+
+    assert not supports_mlp_jvp(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 2)))
+    assert not supports_mlp_jvp(nn.Sequential(nn.GELU(), nn.Linear(3, 2)))
+    assert not supports_mlp_jvp(nn.Linear(3, 2))
+
+
+def test_fn_jvp_method_is_used_and_none_falls_back():
+    net, fn, x = random_field()
+    calls = []
+
+    class Field:
+        def __call__(self, y):
+            return fn(y)
+
+        def jvp(self, y, tangents):
+            calls.append(tangents.shape)
+            return None  # declines: torch.func.jvp is used
+
+    reg = JacobianRegularizer(estimator="exact")
+    torch.testing.assert_close(reg.penalty_per_sample(Field(), x), reg.penalty_per_sample(fn, x))
+    assert calls == [(4, 8, 4)]

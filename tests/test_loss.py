@@ -241,16 +241,33 @@ def test_batch_dims_beyond_one(networks):
         assert out[key].shape == (3, 4), key
 
 
-def test_torch_compile_runs_pql(networks, batch):
-    # The JVP runs eagerly under compile (inductor cannot compile forward-mode AD
-    # through nn.Linear in torch 2.13); the rest of the loss compiles around it.
-    loss = make_loss(networks)
-    out = torch.compile(loss)(batch.clone())  # compiled random draws differ from eager ones
-    assert set(loss.out_keys) <= set(out.keys())
-    total = sum(out[k] for k in loss.out_keys)
+def test_torch_compile_matches_eager(networks, batch, monkeypatch):
+    # With the MLP fast path the whole loss, JVP included, compiles (forward-mode AD would not:
+    # inductor in torch 2.13 fails on it through nn.Linear, so the generic path runs eagerly).
+    import torch._inductor.config as inductor_config
+
+    import torchrl_pql.jacobian as jacobian
+
+    def no_generic_path(*args):
+        raise AssertionError("the generic torch.func.jvp path ran")
+
+    monkeypatch.setattr(jacobian, "_func_jvp", no_generic_path)
+    monkeypatch.setattr(inductor_config, "fallback_random", True)  # eager's random draws
+    # The exact shared-time penalty draws nothing beyond the flow loss's noise and time, so the
+    # flow terms see the same numbers compiled and eager (later draws may come in another order).
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time="shared"))
+    torch.manual_seed(0)
+    eager = loss(batch.clone())
+    torch.manual_seed(0)
+    compiled = torch.compile(loss)(batch.clone())
+    for key in ("loss_flow", "loss_pde", "jacobian_norm_sq"):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-6)
+    default = make_loss(networks)  # the default (Hutchinson, uniform time) compiles too
+    out = torch.compile(default)(batch.clone())
+    total = sum(out[k] for k in default.out_keys)
     assert torch.isfinite(total)
     total.backward()
-    assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)
+    assert all(p.grad is not None for p in default.flow_policy_params.values(True, True) if p.ndim == 2)
 
 
 def test_jacobian_batch_fraction_uses_the_first_rows(networks, batch):
@@ -296,3 +313,28 @@ def test_full_norm_penalty_option(networks, batch):
     torch.testing.assert_close(out["loss_pde"], 0.015 * out["jacobian_norm_sq"])
     assert JacobianRegularizer(0.02).loss_weight(4) == 0.005
     assert JacobianRegularizer(0.02, per_coordinate=False).loss_weight(4) == 0.02
+
+
+@pytest.mark.parametrize("settings", [dict(), dict(time="shared"), dict(num_probes=2), dict(estimator="exact")])
+def test_fast_mlp_jvp_matches_the_generic_path(networks, batch, settings, monkeypatch):
+    from torchrl_pql.loss import _VelocityField
+
+    def run():
+        torch.manual_seed(0)
+        loss = PQLLoss(*networks, jacobian_regularizer=JacobianRegularizer(**settings))
+        out = loss(batch.clone())
+        params = [p for p in loss.flow_policy_params.values(True, True) if p.requires_grad]
+        grads = torch.autograd.grad(out["loss_pde"] + out["loss_flow"], params)
+        return out, grads
+
+    used = []
+    fast_jvp = _VelocityField.jvp
+    monkeypatch.setattr(_VelocityField, "jvp", lambda self, *a: used.append(1) or fast_jvp(self, *a))
+    fast, fast_grads = run()
+    assert used  # the fast path ran (and did not decline)
+    monkeypatch.setattr(_VelocityField, "jvp", lambda self, *a: None)
+    generic, generic_grads = run()
+    for key in ("loss_flow", "loss_pde", "jacobian_norm_sq"):
+        torch.testing.assert_close(fast[key], generic[key])
+    for got, want in zip(fast_grads, generic_grads):
+        torch.testing.assert_close(got, want)

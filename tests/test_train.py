@@ -150,3 +150,25 @@ def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
         train(config(tmp_path, steps=20), synthetic_dataset(), resume=True)
     after = load_latest_checkpoint(tmp_path)
     assert after["step"] == 10 and all(torch.equal(before[k], after["loss"][k]) for k in before)
+
+
+def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
+    # A machine where inductor cannot build (no C++ compiler) still trains: eagerly, with a warning.
+    def broken_compile(module, **kwargs):
+        def call(*args, **kw):
+            raise torch._dynamo.exc.BackendCompilerFailed("inductor", RuntimeError("no C++ compiler"), None)
+        return call
+
+    data = synthetic_dataset()
+    eager = train(config(tmp_path / "eager", steps=5), data)
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    messages = []
+    fallback = train(config(tmp_path / "compiled", steps=5, compile=True), data, log=messages.append)
+    assert any("torch.compile failed" in m and "no C++ compiler" in m for m in messages)
+    assert [r["loss_flow"] for r in fallback["train"]] == [r["loss_flow"] for r in eager["train"]]
+
+
+def test_compiled_training_runs(tmp_path):
+    metrics = train(config(tmp_path, steps=3, compile=True), synthetic_dataset())
+    assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
+    assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])

@@ -5,6 +5,7 @@ import math
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.func import jvp, vmap
 
@@ -65,7 +66,10 @@ class JacobianRegularizer(nn.Module):
             either way. Defaults to ``True``.
 
     The velocity function handed to :meth:`penalty_per_sample` must act on each
-    row of its batch independently (no batch norm), as an MLP does.
+    row of its batch independently (no batch norm), as an MLP does. If it has a
+    method ``jvp(x, tangents)`` returning ``(fn(x), J tangents)`` (or ``None``
+    where it cannot), that is used instead of :func:`torch.func.jvp`: PQLLoss
+    gives its velocity field one for plain Linear/GELU MLPs (:func:`mlp_jvp`).
     """
 
     def __init__(
@@ -121,16 +125,14 @@ class JacobianRegularizer(nn.Module):
             return torch.randn(shape, device=x.device, dtype=x.dtype)
         return torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1)
 
-    # Inductor (torch 2.13) fails on forward-mode AD through nn.Linear ("ZeroTensors are
-    # immutable"); under torch.compile the JVP runs eagerly and the rest of the loss compiles.
-    @torch.compiler.disable
     def value_and_penalty(
         self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns ``fn(x)`` and the per-sample penalty from the same forward pass.
 
         Args:
-            fn: maps a batch ``[B, d]`` to ``[B, d]``, row by row.
+            fn: maps a batch ``[B, d]`` to ``[B, d]``, row by row; it may offer
+                ``fn.jvp(x, tangents)`` (see the class docstring).
             x: the point ``[B, d]`` where the Jacobian is taken.
 
         Returns:
@@ -145,12 +147,9 @@ class JacobianRegularizer(nn.Module):
             tangents = eye.unsqueeze(1).expand(-1, *x.shape)  # [d, B, d]: e_k per row
         else:
             tangents = self._probes(x)
-        if tangents.shape[0] == 1:
-            value, jz = jvp(fn, (x,), (tangents[0],))
-            jz = jz.unsqueeze(0)
-        else:
-            # The primal is computed once; only the tangents are batched.
-            value, jz = vmap(lambda z: jvp(fn, (x,), (z,)), out_dims=(None, 0))(tangents)
+        fast = getattr(fn, "jvp", None)
+        result = fast(x, tangents) if fast is not None else None
+        value, jz = result if result is not None else _func_jvp(fn, x, tangents)
         if value.shape != x.shape:
             raise ValueError(
                 f"JacobianRegularizer: fn must map [B, d] to [B, d], got {tuple(x.shape)} -> {tuple(value.shape)}"
@@ -194,3 +193,66 @@ class JacobianRegularizer(nn.Module):
             f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}, "
             f"batch_fraction={self.batch_fraction}, per_coordinate={self.per_coordinate}"
         )
+
+
+# Inductor (torch 2.13) fails on forward-mode AD through nn.Linear ("ZeroTensors are
+# immutable"); under torch.compile this generic path runs eagerly and the rest compiles.
+# mlp_jvp has no such limit: it is plain autograd ops.
+@torch.compiler.disable
+def _func_jvp(fn, x: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(fn(x), J tangents)`` for tangents ``[P, B, d]`` by :func:`torch.func.jvp`."""
+    if tangents.shape[0] == 1:
+        value, jz = jvp(fn, (x,), (tangents[0],))
+        return value, jz.unsqueeze(0)
+    # The primal is computed once; only the tangents are batched.
+    return vmap(lambda z: jvp(fn, (x,), (z,)), out_dims=(None, 0))(tangents)
+
+
+def supports_mlp_jvp(network: nn.Module) -> bool:
+    """Whether :func:`mlp_jvp` handles ``network``: an ``nn.Sequential`` of
+    ``nn.Linear`` and ``nn.GELU`` layers that starts with a Linear."""
+    return (
+        isinstance(network, nn.Sequential)
+        and len(network) > 0
+        and isinstance(network[0], nn.Linear)
+        and all(type(layer) in (nn.Linear, nn.GELU) for layer in network)
+    )
+
+
+def mlp_jvp(
+    network: nn.Sequential, inputs: torch.Tensor, tangents: torch.Tensor, columns: slice
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward-mode JVP of a Linear/GELU MLP, written as ordinary autograd ops.
+
+    The tangent enters only the input ``columns`` (the noisy action inside the
+    concatenated ``(s, a_t, t)``), so the first layer's tangent is a matmul
+    with those columns of its weight alone. Each later Linear maps the tangent
+    by its weight (no bias); each GELU multiplies it by ``GELU'`` of its
+    pre-activation (``aten.gelu_backward``, differentiable twice). The result
+    equals :func:`torch.func.jvp`'s, and its backward is the same arithmetic,
+    without forward-mode AD's overhead (about 1.4-1.8x faster for the JVP and its
+    backward on the project's CPU) and compilable by inductor.
+
+    Args:
+        network: an MLP accepted by :func:`supports_mlp_jvp`.
+        inputs: ``[B, n]``, the network's input.
+        tangents: ``[P, B, k]``, ``P`` tangents for the ``k`` input ``columns``.
+        columns: the input columns the tangents belong to.
+
+    Returns:
+        ``(network(inputs), J tangents)`` of shapes ``[B, m]`` and ``[P, B, m]``.
+    """
+    hidden, tangent = inputs, tangents
+    for index, layer in enumerate(network):
+        if isinstance(layer, nn.Linear):
+            weight = layer.weight[:, columns] if index == 0 else layer.weight
+            tangent = tangent @ weight.T
+            hidden = F.linear(hidden, layer.weight, layer.bias)
+        else:
+            if tangent.shape[0] == 1:
+                tangent = torch.ops.aten.gelu_backward(tangent[0], hidden, approximate=layer.approximate).unsqueeze(0)
+            else:  # gelu_backward does not broadcast on CPU: one GELU' for all tangents
+                slope = torch.ops.aten.gelu_backward(torch.ones_like(hidden), hidden, approximate=layer.approximate)
+                tangent = tangent * slope
+            hidden = layer(hidden)
+    return hidden, tangent

@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import unravel_key
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+from torchrl.modules.models.flow import FlowMatchingModel
 from torchrl.objectives import FQLLoss
 
-from torchrl_pql.jacobian import JacobianRegularizer
+from torchrl_pql.jacobian import JacobianRegularizer, mlp_jvp, supports_mlp_jvp
 from torchrl_pql.time_sampler import BetaTimeSampler
 
 _DEFAULT = object()
@@ -175,15 +176,9 @@ class PQLLoss(FQLLoss):
             **kwargs,
         )
 
-    def _velocity_fn(self, flow_td: TensorDictBase, shape: torch.Size):
+    def _velocity_fn(self, flow_td: TensorDictBase, shape: torch.Size) -> _VelocityField:
         """The velocity field as a function of the (flattened) noisy action alone."""
-
-        def velocity(action: torch.Tensor) -> torch.Tensor:
-            td = flow_td.clone(False)
-            td.set(self.noise_key, action.reshape(shape))
-            return self.flow_velocity(td).get(self.output_key).reshape(-1, shape[-1])
-
-        return velocity
+        return _VelocityField(self, flow_td, shape)
 
     def flow_loss(self, tensordict: TensorDictBase):
         """The Beta-weighted flow loss (eq. 11) and the Jacobian penalty (eq. 7, 9).
@@ -281,6 +276,41 @@ class PQLLoss(FQLLoss):
             "target_qvalue_network_params",
         )
         return result
+
+
+class _VelocityField:
+    """``u(s, a_t, t)`` of a PQLLoss as a function of the flattened noisy action ``[B, d]``.
+
+    Call it inside the flow policy's ``to_module`` context. ``jvp`` is the fast
+    path :class:`JacobianRegularizer` takes when the velocity operator is a bare
+    :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU MLP (what
+    :func:`make_pql_networks` builds); it returns ``None`` otherwise (observation
+    encoders, LayerNorm, custom networks), and :func:`torch.func.jvp` is used.
+    """
+
+    def __init__(self, loss: PQLLoss, flow_td: TensorDictBase, shape: torch.Size) -> None:
+        self.loss, self.flow_td, self.shape = loss, flow_td, shape
+
+    def __call__(self, action: torch.Tensor) -> torch.Tensor:
+        loss = self.loss
+        td = self.flow_td.clone(False)
+        td.set(loss.noise_key, action.reshape(self.shape))
+        return loss.flow_velocity(td).get(loss.output_key).reshape(-1, self.shape[-1])
+
+    def jvp(self, action: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        operator = self.loss.flow_velocity
+        model = getattr(operator, "module", None)
+        if type(operator) is not TensorDictModule or not isinstance(model, FlowMatchingModel):
+            return None
+        if not supports_mlp_jvp(model.velocity_network):
+            return None
+        observation = self.flow_td.get(operator.in_keys[0])
+        time = self.flow_td.get(self.loss.time_key)
+        rows, width = action.shape
+        observation = observation.reshape(rows, -1)
+        inputs = torch.cat((observation, action, time.reshape(rows, -1)), -1)  # FlowMatchingModel.velocity's order
+        columns = slice(observation.shape[-1], observation.shape[-1] + width)
+        return mlp_jvp(model.velocity_network, inputs, tangents, columns)
 
 
 class MissingKeyError(KeyError):
