@@ -217,7 +217,8 @@ def to_markdown(result):
         f"- versions: torch {result['torch']}, torchrl {result['torchrl']}, tensordict {result['tensordict']}",
         f"- command: `{result['command']}`",
         f"- {result['rounds']} alternating rounds of {result['steps']} steps; medians; "
-        f"compile {'on' if result['compile'] else 'off'}; device {result['device']}; threads {result['threads']}",
+        f"compile {'on' if result['compile'] else 'off'}; device {result['device']}; threads {result['threads']}; "
+        f"denormals {'flushed' if result.get('flush_denormal') else 'kept'}",
         f"- large float32 matmul: {result['matmul_gflops']:.0f} GFLOP/s",
         "- every torch contender: Adam (fused kernel), SoftUpdate(tau=0.005), batch from memory",
         "",
@@ -243,10 +244,15 @@ def main():
     parser.add_argument("--compile", action="store_true")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--jax", action="store_true", help="also time FQL in JAX (needs jax; CPU only)")
+    parser.add_argument(
+        "--flush-denormal", action=argparse.BooleanOptionalAction, default=True,
+        help="flush denormal floats to zero, as training does (TrainConfig.flush_denormal) and XLA does",
+    )
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(args.flush_denormal)
     if args.jax:
         if args.device != "cpu":
             parser.error("--jax times JAX on the CPU only; drop --device or --jax")
@@ -263,9 +269,9 @@ def main():
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {device_name}, {torch.get_num_threads()} threads",
         "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-        "command": "python benchmarks/speed.py " + " ".join(f"--{k} {v}" for k, v in vars(args).items() if k not in ("out",) and v not in (None, False)),
+        "command": " ".join(["python benchmarks/speed.py", *sys.argv[1:]]),
         "rounds": args.rounds, "steps": args.steps, "compile": args.compile, "device": args.device,
-        "threads": torch.get_num_threads(), "matmul_gflops": matmul_gflops(args.device), "rows": rows,
+        "threads": torch.get_num_threads(), "flush_denormal": args.flush_denormal, "matmul_gflops": matmul_gflops(args.device), "rows": rows,
     }
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

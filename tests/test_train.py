@@ -172,3 +172,20 @@ def test_compiled_training_runs(tmp_path):
     metrics = train(config(tmp_path, steps=3, compile=True), synthetic_dataset())
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
+
+
+def test_denormals_are_flushed_while_training_only(tmp_path, monkeypatch):
+    seen = []
+    real = torch.set_flush_denormal
+
+    def record(mode):
+        seen.append((mode, torch.tensor(1e-40).item()))
+        return real(mode)
+
+    monkeypatch.setattr(torch, "set_flush_denormal", record)
+    train(config(tmp_path / "on", steps=2), synthetic_dataset())
+    assert [mode for mode, _ in seen] == [True, False]
+    assert torch.tensor(1e-40).item() != 0  # restored: denormals exist again after training
+    seen.clear()
+    train(config(tmp_path / "off", steps=2, flush_denormal=False), synthetic_dataset())
+    assert seen == []

@@ -57,6 +57,7 @@ _HELP = {
     "run_dir": "where logs, checkpoints, metrics and plots go",
     "threads": "torch CPU threads",
     "compile": "torch.compile the loss (about 1.4x the steps/s on CPU; on in the embedded default)",
+    "flush_denormal": "flush denormal floats to zero while training, as XLA does (default; they slow CPU kernels)",
 }
 
 

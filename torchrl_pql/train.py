@@ -69,6 +69,10 @@ class TrainConfig:
     progress: bool = True
     threads: int | None = None
     compile: bool = False  # torch.compile the loss (forward and backward); eager if inductor fails
+    # Flush denormal floats (|x| < 1.2e-38) to zero on CPU while training, as XLA does. Without
+    # it, compiled training slowed from 82 to 65 steps/s over 8k steps (and to ~44 by 40k) on
+    # this project's CPU as denormals accumulated; with it, it stayed at ~80.
+    flush_denormal: bool = True
 
     def validate(self) -> None:
         if self.variant not in VARIANTS:
@@ -293,6 +297,7 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
         return out
 
     handlers = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    flushing = cfg.flush_denormal and torch.set_flush_denormal(True)  # False where the CPU cannot
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, unit="step", dynamic_ncols=True)
@@ -335,6 +340,8 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
                 path = checkpoint(step)
                 raise Interrupted(f"{signal.Signals(stop['signal']).name} at step {step}; checkpoint {path}")
     finally:
+        if flushing:
+            torch.set_flush_denormal(False)  # the process default again
         bar.close()
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
