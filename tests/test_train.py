@@ -174,18 +174,24 @@ def test_compiled_training_runs(tmp_path):
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 
 
-def test_denormals_are_flushed_while_training_only(tmp_path, monkeypatch):
-    seen = []
-    real = torch.set_flush_denormal
+def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
+    # torch's threads copy the setting when they start: set first, it covers all of them.
+    code = (
+        "import torch\n"
+        "from torchrl_pql.train import flush_denormals\n"
+        "torch.set_num_threads(2)\n"
+        "print(flush_denormals())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert float(out.stdout.split()[-1]) == 1.0
 
-    def record(mode):
-        seen.append((mode, torch.tensor(1e-40).item()))
-        return real(mode)
 
-    monkeypatch.setattr(torch, "set_flush_denormal", record)
+def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
+    import torchrl_pql.train as train_module
+
+    calls = []
+    monkeypatch.setattr(train_module, "flush_denormals", lambda: calls.append(1) or 1.0)
     train(config(tmp_path / "on", steps=2), synthetic_dataset())
-    assert [mode for mode, _ in seen] == [True, False]
-    assert torch.tensor(1e-40).item() != 0  # restored: denormals exist again after training
-    seen.clear()
+    assert calls == [1]
     train(config(tmp_path / "off", steps=2, flush_denormal=False), synthetic_dataset())
-    assert seen == []
+    assert calls == [1]

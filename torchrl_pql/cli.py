@@ -234,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     from torchrl_pql.train import Interrupted, NonFiniteError
 
     args = build_parser().parse_args(argv)
+    if args.command == "train" and getattr(args, "flush_denormal", True):
+        from torchrl_pql.train import flush_denormals
+
+        flush_denormals()  # before any parallel torch work, so every torch thread inherits it
     command = {"train": cmd_train, "eval": cmd_eval, "generate": cmd_generate, "info": cmd_info}[args.command]
     try:
         return command(args)

@@ -69,9 +69,7 @@ class TrainConfig:
     progress: bool = True
     threads: int | None = None
     compile: bool = False  # torch.compile the loss (forward and backward); eager if inductor fails
-    # Flush denormal floats (|x| < 1.2e-38) to zero on CPU while training, as XLA does. Without
-    # it, compiled training slowed from 82 to 65 steps/s over 8k steps (and to ~44 by 40k) on
-    # this project's CPU as denormals accumulated; with it, it stayed at ~80.
+    # Flush denormal floats (|x| < 1.2e-38) to zero on CPU, as XLA does; see flush_denormals().
     flush_denormal: bool = True
 
     def validate(self) -> None:
@@ -92,6 +90,22 @@ class TrainConfig:
             torch.device(self.device)
         except RuntimeError as err:
             raise ValueError(f"device {self.device!r} is not a torch device ({err})") from None
+
+
+def flush_denormals() -> float:
+    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``) for the process.
+
+    Without it, compiled training on this project's CPU slowed from 82 to 65 steps/s within 8k
+    steps, and to about 44 by 40k, as denormals accumulated; with it, it stayed at about 80.
+    The setting is per thread and torch's worker threads copy it when they start, so it covers
+    them only if it is set before torch's first parallel operation (``torchrl-pql`` sets it at
+    start-up). Returns the share of a parallel operation's chunks that flush: 1.0 when every
+    thread does, 0.0 where the CPU cannot flush.
+    """
+    if not torch.set_flush_denormal(True):
+        return 0.0
+    probe = torch.full((1 << 20,), 1e-39)  # large enough to be split across the threads
+    return (probe * 1.0 == 0).float().mean().item()
 
 
 class NonFiniteError(RuntimeError):
@@ -297,7 +311,14 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
         return out
 
     handlers = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    flushing = cfg.flush_denormal and torch.set_flush_denormal(True)  # False where the CPU cannot
+    if cfg.flush_denormal:
+        covered = flush_denormals()
+        if covered < 1:
+            log(
+                f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's "
+                "threads started before; call torchrl_pql.train.flush_denormals() before any torch work "
+                "to cover them (torchrl-pql does)"
+            )
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, unit="step", dynamic_ncols=True)
@@ -340,8 +361,6 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
                 path = checkpoint(step)
                 raise Interrupted(f"{signal.Signals(stop['signal']).name} at step {step}; checkpoint {path}")
     finally:
-        if flushing:
-            torch.set_flush_denormal(False)  # the process default again
         bar.close()
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
