@@ -8,6 +8,7 @@ they share the machine's state; the figure quoted is the median over rounds.
     python benchmarks/speed.py --profile quick       # cube-single shapes only
     python benchmarks/speed.py --compile             # also torch.compile'd losses
     python benchmarks/speed.py --device cuda         # on a GPU
+    python benchmarks/speed.py --device cuda --compile --compile-mode reduce-overhead   # + CUDA graphs
     python benchmarks/speed.py --jax                 # also FQL in JAX (benchmarks/jax_fql.py)
 
 Writes ``benchmarks/results/speed-<profile>.json`` and ``.md``.
@@ -32,6 +33,7 @@ from torch.utils.flop_counter import flop_registry
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
+from torchrl_pql.train import COMPILE_MODES
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
 SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256)}
@@ -81,7 +83,7 @@ def make_batch(batch, obs, act, device):
 
 
 class Contender:
-    def __init__(self, name, setting, hidden, obs, act, device, compile_loss):
+    def __init__(self, name, setting, hidden, obs, act, device, compile_loss, compile_mode="default"):
         torch.manual_seed(0)
         setting = {"loss": "fql"} if setting is None else dict(setting)
         fql = setting.pop("loss", None) == "fql"
@@ -95,7 +97,7 @@ class Contender:
         # The fused kernel, as the training loop uses (torchrl_pql.train.build_optimizer).
         self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4, fused=True)
         self.updater = SoftUpdate(self.loss, tau=0.005)
-        self.forward = torch.compile(self.loss) if compile_loss else self.loss
+        self.forward = torch.compile(self.loss, mode=compile_mode) if compile_loss else self.loss
 
     def step(self, batch):
         out = self.forward(batch)
@@ -176,7 +178,7 @@ def sync(device):
 def run_case(size, shape, batch_size, names, args):
     obs, act = SHAPES[shape]
     names = names or (COMPILE_SETTINGS if args.compile else list(SETTINGS))
-    contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile) for n in names]
+    contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile, args.compile_mode) for n in names]
     if args.jax:
         contenders.append(JaxContender(SIZES[size], obs, act, batch_size))
         names = [*names, JAX_FQL]
@@ -242,6 +244,10 @@ def main():
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true")
+    parser.add_argument(
+        "--compile-mode", default="default", choices=COMPILE_MODES,
+        help="torch.compile mode (reduce-overhead: CUDA graphs on a GPU)",
+    )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--jax", action="store_true", help="also time FQL in JAX (needs jax; CPU only)")
     parser.add_argument(

@@ -89,6 +89,11 @@ def test_large_jacobian_weights_stay_finite(tmp_path, weight):
     assert metrics["train"][-1]["jacobian_norm_sq"] < metrics["train"][0]["jacobian_norm_sq"] or weight == 0.015
 
 
+def test_unknown_compile_mode_is_named(tmp_path):
+    with pytest.raises(ValueError, match="compile_mode must be one of .* got 'fast'"):
+        train(config(tmp_path, compile=True, compile_mode="fast"), synthetic_dataset())
+
+
 def test_invalid_config_fails_before_training(tmp_path):
     with pytest.raises(ValueError, match="variant"):
         train(config(tmp_path, variant="bogus"), synthetic_dataset())
@@ -168,8 +173,9 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
     assert [r["loss_flow"] for r in fallback["train"]] == [r["loss_flow"] for r in eager["train"]]
 
 
-def test_compiled_training_runs(tmp_path):
-    metrics = train(config(tmp_path, steps=3, compile=True), synthetic_dataset())
+@pytest.mark.parametrize("mode", ["default", "reduce-overhead"])  # CUDA graphs are skipped on CPU
+def test_compiled_training_runs(tmp_path, mode):
+    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode), synthetic_dataset())
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 

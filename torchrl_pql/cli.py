@@ -1,6 +1,6 @@
 """``torchrl-pql``: train, evaluate and generate data from one command.
 
-    torchrl-pql train                                   # the embedded default (CPU, ~31 min; 16 cached)
+    torchrl-pql train                                   # the embedded default (2 CPU cores: ~26 min; 10 cached)
     torchrl-pql train ogbench:cube-single-play-singletask-task2-v0 --variant pql
     torchrl-pql train minari:D4RL/pen/human-v2 --steps 500000 --device cuda
     torchrl-pql eval RUN_DIR --episodes 50
@@ -20,6 +20,7 @@ import sys
 from torchrl_pql.data.datasets import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.loss import VARIANTS
+from torchrl_pql.train import COMPILE_MODES
 from torchrl_pql.presets import task_preset
 
 # The embedded default: a real experiment sized for 2 CPU cores. cube-single does not learn
@@ -57,6 +58,7 @@ _HELP = {
     "run_dir": "where logs, checkpoints, metrics and plots go",
     "threads": "torch CPU threads",
     "compile": "torch.compile the loss (about 1.4x the steps/s on CPU; on in the embedded default)",
+    "compile_mode": "torch.compile mode with --compile (reduce-overhead: CUDA graphs on a GPU; unmeasured here)",
     "flush_denormal": "flush denormal floats to zero while training, as XLA does (default; they slow CPU kernels)",
 }
 
@@ -74,6 +76,7 @@ _CHOICES = {
     "regularizer_time": ["uniform", "shared"],
     "weighting": ["paper", "importance", "none"],
     "logger": ["csv", "wandb", "tensorboard", "none"],
+    "compile_mode": list(COMPILE_MODES),
 }
 _OPTIONAL_INTS = ("num_probes", "task", "threads")
 

@@ -24,6 +24,9 @@ from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import ACTIVATIONS, make_pql_networks
 
 
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+
+
 @dataclasses.dataclass
 class TrainConfig:
     """Every hyperparameter, with the paper's defaults (Table 7) and FQL's."""
@@ -69,6 +72,7 @@ class TrainConfig:
     progress: bool = True
     threads: int | None = None
     compile: bool = False  # torch.compile the loss (forward and backward); eager if inductor fails
+    compile_mode: str = "default"  # torch.compile's mode; "reduce-overhead" adds CUDA graphs on a GPU
     # Flush denormal floats (|x| < 1.2e-38) to zero on CPU, as XLA does; see flush_denormals().
     flush_denormal: bool = True
 
@@ -80,6 +84,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         if self.optimizer not in ("adam", "adamw"):
             raise ValueError(f"optimizer must be 'adam' or 'adamw', got {self.optimizer!r}")
         if self.logger not in ("csv", "wandb", "tensorboard", "none"):
@@ -291,7 +297,7 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
     def on_signal(signum, frame):
         stop["signal"] = signum
 
-    forward = torch.compile(loss) if cfg.compile else loss
+    forward = torch.compile(loss, mode=cfg.compile_mode) if cfg.compile else loss
     compiled_once = not cfg.compile
 
     def compute_losses(batch):
