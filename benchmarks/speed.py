@@ -20,6 +20,7 @@ import datetime
 import json
 import pathlib
 import platform
+import shlex
 import statistics
 import sys
 import time
@@ -33,7 +34,7 @@ from torch.utils.flop_counter import flop_registry
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
-from torchrl_pql.train import COMPILE_MODES
+from torchrl_pql.train import COMPILE_MODES, flush_denormals
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
 SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256)}
@@ -220,7 +221,7 @@ def to_markdown(result):
         f"- command: `{result['command']}`",
         f"- {result['rounds']} alternating rounds of {result['steps']} steps; medians; "
         f"compile {'on' if result['compile'] else 'off'}; device {result['device']}; threads {result['threads']}; "
-        f"denormals {'flushed' if result.get('flush_denormal') else 'kept'}",
+        f"denormals flushed on {result.get('flush_denormal', 0):.0%} of the threads' work",
         f"- large float32 matmul: {result['matmul_gflops']:.0f} GFLOP/s",
         "- every torch contender: Adam (fused kernel), SoftUpdate(tau=0.005), batch from memory",
         "",
@@ -258,7 +259,7 @@ def main():
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(args.flush_denormal)
+    flushed = flush_denormals() if args.flush_denormal else 0.0  # before any parallel work
     if args.jax:
         if args.device != "cpu":
             parser.error("--jax times JAX on the CPU only; drop --device or --jax")
@@ -275,9 +276,9 @@ def main():
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": f"{platform.node()} {device_name}, {torch.get_num_threads()} threads",
         "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
-        "command": " ".join(["python benchmarks/speed.py", *sys.argv[1:]]),
+        "command": shlex.join(["python", "benchmarks/speed.py", *sys.argv[1:]]),
         "rounds": args.rounds, "steps": args.steps, "compile": args.compile, "device": args.device,
-        "threads": torch.get_num_threads(), "flush_denormal": args.flush_denormal, "matmul_gflops": matmul_gflops(args.device), "rows": rows,
+        "threads": torch.get_num_threads(), "flush_denormal": flushed, "matmul_gflops": matmul_gflops(args.device), "rows": rows,
     }
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from conftest import ACT, OBS, make_batch
+from conftest import ACT, BATCH as BATCH_ROWS, OBS, make_batch
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, VARIANTS, make_pql_networks
 
 
@@ -327,14 +327,44 @@ def test_fast_mlp_jvp_matches_the_generic_path(networks, batch, settings, monkey
         grads = torch.autograd.grad(out["loss_pde"] + out["loss_flow"], params)
         return out, grads
 
-    used = []
+    results = []
     fast_jvp = _VelocityField.jvp
-    monkeypatch.setattr(_VelocityField, "jvp", lambda self, *a: used.append(1) or fast_jvp(self, *a))
+
+    def recorded(self, *args):
+        results.append(fast_jvp(self, *args))
+        return results[-1]
+
+    monkeypatch.setattr(_VelocityField, "jvp", recorded)
     fast, fast_grads = run()
-    assert used  # the fast path ran (and did not decline)
+    assert results and all(r is not None for r in results)  # the fast path ran and did not decline
     monkeypatch.setattr(_VelocityField, "jvp", lambda self, *a: None)
     generic, generic_grads = run()
     for key in ("loss_flow", "loss_pde", "jacobian_norm_sq"):
         torch.testing.assert_close(fast[key], generic[key])
     for got, want in zip(fast_grads, generic_grads):
         torch.testing.assert_close(got, want)
+
+
+
+def test_fast_jvp_declines_what_it_cannot_reproduce(batch):
+    # Pruning recomputes the weight in a forward pre-hook, which mlp_jvp would skip; LayerNorm
+    # is not a layer it knows. Both must take the generic path and so match a plain forward.
+    from torch.nn.utils import prune
+
+    from torchrl_pql.loss import _VelocityField
+
+    torch.manual_seed(0)
+    pruned = make_pql_networks(OBS, ACT, hidden_sizes=[32, 32])
+    prune.l1_unstructured(pruned[0].module.velocity_network[0], "weight", amount=0.5)
+    torch.manual_seed(0)
+    normed = make_pql_networks(OBS, ACT, hidden_sizes=[32, 32], actor_layer_norm=True)
+    for networks in (pruned, normed):
+        loss = PQLLoss(*networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time="shared"))
+        flow_td = batch.select("observation").clone()
+        flow_td.set(loss.time_key, torch.rand(BATCH_ROWS, 1))
+        field = _VelocityField(loss, flow_td, batch["action"].shape)
+        with loss.flow_policy_params.to_module(loss.flow_policy):
+            assert field.jvp(batch["action"], torch.randn(1, *batch["action"].shape)) is None
+        torch.manual_seed(1)
+        out = loss(batch.clone())
+        assert torch.isfinite(out["loss_pde"])

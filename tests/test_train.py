@@ -180,6 +180,7 @@ def test_compiled_training_runs(tmp_path, mode):
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 
 
+@pytest.mark.skipif(not torch.set_flush_denormal(False), reason="this CPU cannot flush denormals")
 def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
     # torch's threads copy the setting when they start: set first, it covers all of them.
     code = (

@@ -1,6 +1,6 @@
 """``torchrl-pql``: train, evaluate and generate data from one command.
 
-    torchrl-pql train                                   # the embedded default (2 CPU cores: ~26 min; 10 cached)
+    torchrl-pql train                                   # the embedded default (2 CPU cores: ~13 min; 7 cached)
     torchrl-pql train ogbench:cube-single-play-singletask-task2-v0 --variant pql
     torchrl-pql train minari:D4RL/pen/human-v2 --steps 500000 --device cuda
     torchrl-pql eval RUN_DIR --episodes 50
@@ -23,16 +23,16 @@ from torchrl_pql.loss import VARIANTS
 from torchrl_pql.train import COMPILE_MODES
 from torchrl_pql.presets import task_preset
 
-# The embedded default: a real experiment sized for 2 CPU cores. cube-single does not learn
-# from smaller datasets or in fewer steps (README, "What the first command does"): with 100, 200,
-# 300 or 500 episodes, success stayed at 0-4% up to 25-30k steps. So it uses the official-size
-# dataset (generated once, then cached; it is the one `ogbench:cube-single-play-...` names) and
-# 40k steps.
+# The embedded default: a real experiment sized for 2 CPU cores, about 13 min on a fresh machine
+# (README, "What the first command does"). The first 300 episodes of the official cube-single
+# play procedure (4.4 min to generate; later runs reuse the file) and 30k compiled steps reach
+# 28% success (0% at 20k, 8% at 25k); the official 1000 episodes took 14.5 min to generate for
+# 24% at 30k and 40k.
 QUICKSTART_ENV = "cube-single"
-QUICKSTART_EPISODES = DEFAULT_EPISODES
+QUICKSTART_EPISODES = 300
 QUICKSTART = {
     "hidden_sizes": (256, 256),
-    "steps": 40_000,
+    "steps": 30_000,
     "eval_interval": 10_000,
     "eval_episodes": 25,
     "checkpoint_interval": 10_000,
@@ -57,9 +57,9 @@ _HELP = {
     "logger": "csv, wandb (offline without a network), tensorboard or none",
     "run_dir": "where logs, checkpoints, metrics and plots go",
     "threads": "torch CPU threads",
-    "compile": "torch.compile the loss (about 1.4x the steps/s on CPU; on in the embedded default)",
+    "compile": "torch.compile the loss (1.5x the steps/s at [256, 256] on CPU, no gain at [512]*4; on in the embedded default)",
     "compile_mode": "torch.compile mode with --compile (reduce-overhead: CUDA graphs on a GPU; unmeasured here)",
-    "flush_denormal": "flush denormal floats to zero while training, as XLA does (default; they slow CPU kernels)",
+    "flush_denormal": "flush denormal floats to zero for the process, as XLA does (default; they slow CPU kernels)",
 }
 
 

@@ -21,7 +21,8 @@ class JacobianRegularizer(nn.Module):
     PQL adds ``lambda * E ||d u(s, a_t, t) / d a_t||_F^2`` to the flow loss
     (eq. 7). The squared Frobenius norm is estimated without forming the
     Jacobian by Hutchinson's identity ``||J||_F^2 = E_z ||J z||^2`` (eq. 9),
-    ``J z`` being one forward-mode JVP (:func:`torch.func.jvp`) per probe ``z``.
+    ``J z`` being one forward-mode JVP per probe ``z`` (:func:`torch.func.jvp`,
+    or the velocity field's own ``jvp``, see below).
     ``lambda`` is applied once (eq. 7 already contains it; Algorithm 1 line 12
     multiplies again, which we read as a typo).
 
@@ -208,14 +209,29 @@ def _func_jvp(fn, x: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor
     return vmap(lambda z: jvp(fn, (x,), (z,)), out_dims=(None, 0))(tangents)
 
 
+def has_hooks(module: nn.Module) -> bool:
+    """Whether calling ``module`` runs anything besides its ``forward``: forward hooks or
+    pre-hooks on it, or global module hooks (pruning and old-style weight norm use pre-hooks)."""
+    from torch.nn.modules import module as module_state
+
+    return bool(
+        module._forward_hooks
+        or module._forward_pre_hooks
+        or module_state._global_forward_hooks
+        or module_state._global_forward_pre_hooks
+    )
+
+
 def supports_mlp_jvp(network: nn.Module) -> bool:
-    """Whether :func:`mlp_jvp` handles ``network``: an ``nn.Sequential`` of
-    ``nn.Linear`` and ``nn.GELU`` layers that starts with a Linear."""
+    """Whether :func:`mlp_jvp` computes exactly what calling ``network`` does: a plain
+    ``nn.Sequential`` (not a subclass) of plain ``nn.Linear`` and ``nn.GELU`` layers that starts
+    with a Linear, with no hooks (:func:`has_hooks`; parametrized layers are subclasses)."""
     return (
-        isinstance(network, nn.Sequential)
+        type(network) is nn.Sequential
         and len(network) > 0
-        and isinstance(network[0], nn.Linear)
-        and all(type(layer) in (nn.Linear, nn.GELU) for layer in network)
+        and type(network[0]) is nn.Linear
+        and all(type(layer) in (nn.Linear, nn.GELU) and not has_hooks(layer) for layer in network)
+        and not has_hooks(network)
     )
 
 
@@ -229,7 +245,8 @@ def mlp_jvp(
     with those columns of its weight alone. Each later Linear maps the tangent
     by its weight (no bias); each GELU multiplies it by ``GELU'`` of its
     pre-activation (``aten.gelu_backward``, differentiable twice). The result
-    equals :func:`torch.func.jvp`'s, and its backward is the same arithmetic,
+    equals :func:`torch.func.jvp`'s (bit for bit with one tangent, to rounding
+    with several), and its backward is the same arithmetic,
     without forward-mode AD's overhead (about 1.4-1.8x faster for the JVP and its
     backward on the project's CPU) and compilable by inductor.
 

@@ -9,7 +9,7 @@ from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 from torchrl.modules.models.flow import FlowMatchingModel
 from torchrl.objectives import FQLLoss
 
-from torchrl_pql.jacobian import JacobianRegularizer, mlp_jvp, supports_mlp_jvp
+from torchrl_pql.jacobian import has_hooks, JacobianRegularizer, mlp_jvp, supports_mlp_jvp
 from torchrl_pql.time_sampler import BetaTimeSampler
 
 _DEFAULT = object()
@@ -300,12 +300,14 @@ class _VelocityField:
     def jvp(self, action: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         operator = self.loss.flow_velocity
         model = getattr(operator, "module", None)
-        if type(operator) is not TensorDictModule or not isinstance(model, FlowMatchingModel):
-            return None
-        if not supports_mlp_jvp(model.velocity_network):
+        if type(operator) is not TensorDictModule or type(model) is not FlowMatchingModel:
+            return None  # encoders, or a model whose velocity may differ from FlowMatchingModel's
+        if has_hooks(operator) or has_hooks(model) or not supports_mlp_jvp(model.velocity_network):
             return None
         observation = self.flow_td.get(operator.in_keys[0])
         time = self.flow_td.get(self.loss.time_key)
+        if observation.shape[:-1] != self.shape[:-1] or time.shape != (*self.shape[:-1], 1):
+            return None  # let FlowMatchingModel.velocity raise its own shape error
         rows, width = action.shape
         observation = observation.reshape(rows, -1)
         inputs = torch.cat((observation, action, time.reshape(rows, -1)), -1)  # FlowMatchingModel.velocity's order

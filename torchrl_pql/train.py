@@ -73,7 +73,7 @@ class TrainConfig:
     threads: int | None = None
     compile: bool = False  # torch.compile the loss (forward and backward); eager if inductor fails
     compile_mode: str = "default"  # torch.compile's mode; "reduce-overhead" adds CUDA graphs on a GPU
-    # Flush denormal floats (|x| < 1.2e-38) to zero on CPU, as XLA does; see flush_denormals().
+    # Flush denormal floats (|x| < 1.2e-38) to zero, process-wide, as XLA does; see flush_denormals().
     flush_denormal: bool = True
 
     def validate(self) -> None:
@@ -99,7 +99,8 @@ class TrainConfig:
 
 
 def flush_denormals() -> float:
-    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``) for the process.
+    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``) for the process;
+    it stays on (:func:`train` calls it unless ``flush_denormal=False``, and does not undo it).
 
     Without it, compiled training on this project's CPU slowed from 82 to 65 steps/s within 8k
     steps, and to about 44 by 40k, as denormals accumulated; with it, it stayed at about 80.
@@ -239,6 +240,14 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    if cfg.flush_denormal:  # for the process, and before this run's own parallel work
+        covered = flush_denormals()
+        if covered < 1:
+            log(
+                f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's "
+                "threads started before; call torchrl_pql.train.flush_denormals() before any torch work "
+                "to cover them (torchrl-pql does)"
+            )
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -300,31 +309,33 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
     forward = torch.compile(loss, mode=cfg.compile_mode) if cfg.compile else loss
     compiled_once = not cfg.compile
 
-    def compute_losses(batch):
+    def forward_backward(batch, step: int):
+        out = forward(batch)
+        losses = {key: out[key] for key in loss.out_keys}
+        _check_finite(losses, step, "loss")
+        optimizer.zero_grad(set_to_none=True)
+        sum(losses.values()).backward()
+        return out
+
+    def compute_gradients(batch, step: int):
+        """Loss and gradients; the first compiled step (forward and the backward that inductor
+        builds lazily) falls back to eager if inductor cannot build, e.g. without a C++ compiler."""
         nonlocal forward, compiled_once
         if compiled_once:
-            return forward(batch)
+            return forward_backward(batch, step)
         try:
-            out = forward(batch)
-        except torch._dynamo.exc.BackendCompilerFailed as err:  # e.g. inductor finds no C++ compiler
+            out = forward_backward(batch, step)
+        except torch._dynamo.exc.BackendCompilerFailed as err:
             cause = getattr(err, "inner_exception", None) or err
             reason = (str(cause).splitlines() or [""])[0][:200]
-            log(f"warning: torch.compile failed ({type(cause).__name__}: {reason}); "
-                "training eagerly (pass --no-compile to skip compiling)")
+            log(f"warning: torch.compile failed ({type(cause).__name__}: {reason}); training eagerly "
+                "(compile=False, or --no-compile, skips compiling)")
             forward = loss
-            out = forward(batch)
+            out = forward_backward(batch, step)
         compiled_once = True
         return out
 
     handlers = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if cfg.flush_denormal:
-        covered = flush_denormals()
-        if covered < 1:
-            log(
-                f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's "
-                "threads started before; call torchrl_pql.train.flush_denormals() before any torch work "
-                "to cover them (torchrl-pql does)"
-            )
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.steps, initial=start, disable=not cfg.progress, unit="step", dynamic_ncols=True)
@@ -333,11 +344,7 @@ def train(cfg: TrainConfig, dataset: OfflineDataset, *, resume: bool = False, lo
     try:
         while step < cfg.steps:
             batch = buffer.sample()
-            out = compute_losses(batch)
-            losses = {key: out[key] for key in loss.out_keys}
-            _check_finite(losses, step + 1, "loss")
-            optimizer.zero_grad(set_to_none=True)
-            sum(losses.values()).backward()
+            out = compute_gradients(batch, step + 1)
             grad_norm = torch.nn.utils.get_total_norm([p.grad for p in loss.parameters() if p.grad is not None])
             _check_finite({"gradient norm": grad_norm}, step + 1, "")
             optimizer.step()
