@@ -23,11 +23,11 @@ from torchrl_pql.loss import VARIANTS
 from torchrl_pql.train import COMPILE_MODES
 from torchrl_pql.presets import task_preset
 
-# The embedded default: a real experiment sized for 2 CPU cores, about 13 min on a fresh machine
+# The embedded default: a real experiment sized for 2 CPU cores, 13 min on a fresh machine
 # (README, "What the first command does"). The first 300 episodes of the official cube-single
-# play procedure (4.4 min to generate; later runs reuse the file) and 30k compiled steps reach
-# 28% success (0% at 20k, 8% at 25k); the official 1000 episodes took 14.5 min to generate for
-# 24% at 30k and 40k.
+# play procedure (4 min 15 s to generate with validation; later runs reuse the file) and 30k
+# compiled steps reach 28% success (0% at 20k, 8% at 25k); the official 1000 episodes take
+# 14.5 min to generate, for 24% at 30k and 40k.
 QUICKSTART_ENV = "cube-single"
 QUICKSTART_EPISODES = 300
 QUICKSTART = {
