@@ -34,7 +34,8 @@ from torch.utils.flop_counter import flop_registry
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
-from torchrl_pql.train import COMPILE_MODES, flush_denormals
+from torchrl_pql.config import COMPILE_MODES
+from torchrl_pql.trainer import flush_denormals
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
 SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256)}
@@ -95,7 +96,7 @@ class Contender:
             self.loss = PQLLoss(*nets, alpha=300.0, time_sampler=BetaTimeSampler(3.0), **setting)
         self.loss.make_value_estimator(gamma=0.99)
         self.name = name
-        # The fused kernel, as the training loop uses (torchrl_pql.train.build_optimizer).
+        # The fused kernel, as the training loop uses (torchrl_pql.trainer.build_optimizer).
         self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4, fused=True)
         self.updater = SoftUpdate(self.loss, tau=0.005)
         self.forward = torch.compile(self.loss, mode=compile_mode) if compile_loss else self.loss
@@ -253,7 +254,7 @@ def main():
     parser.add_argument("--jax", action="store_true", help="also time FQL in JAX (needs jax; CPU only)")
     parser.add_argument(
         "--flush-denormal", action=argparse.BooleanOptionalAction, default=True,
-        help="flush denormal floats to zero, as training does (TrainConfig.flush_denormal) and XLA does",
+        help="flush denormal floats to zero, as training does (trainer.flush_denormal) and XLA does",
     )
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
     args = parser.parse_args()

@@ -28,8 +28,8 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "transitions  2,000" in out and "eval success" in out and "curves.png" in out
     config = json.loads((run / "config.json").read_text())
-    assert config["alpha"] == 300.0  # FQL's cube preset
-    assert config["jacobian_weight"] == 0.015 and config["beta_alpha"] == 3.0
+    assert config["loss"]["alpha"] == 300.0  # FQL's cube preset
+    assert config["loss"]["jacobian_regularizer"]["weight"] == 0.015 and config["loss"]["time_sampler"]["alpha"] == 3.0
     assert main([*args, "--steps", "8", "--resume"]) == 0
     assert "resumed" in capsys.readouterr().out
     metrics = json.loads((run / "metrics.json").read_text())
@@ -46,15 +46,15 @@ def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
     # quick-start dataset and trains with QUICKSTART's settings, which explicit flags override.
     import torchrl_pql.cli as cli
 
-    monkeypatch.setattr(cli, "QUICKSTART_EPISODES", 2)
+    monkeypatch.setattr(cli, "EMBEDDED_EPISODES", 2)
     run = tmp_path / "default"
     argv = ["train", "--data-dir", str(data_dir), "--run-dir", str(run), "--steps", "2", *TINY, "--eval-episodes", "0"]
     assert main(argv) == 0
     config = json.loads((run / "config.json").read_text())
-    assert config["dataset"].endswith("ogbench/cube-single-play-2ep-v0.npz")
-    assert config["eval_interval"] == cli.QUICKSTART["eval_interval"] and config["steps"] == 2
-    assert config["hidden_sizes"] == [16, 16] and config["alpha"] == 300.0
-    assert config["compile"] is True  # the default trains a torch.compile'd loss
+    assert config["data"]["dataset"].endswith("ogbench/cube-single-play-2ep-v0.npz")
+    assert config["eval"]["interval"] == cli.EMBEDDED_DEFAULT["eval.interval"] and config["trainer"]["steps"] == 2
+    assert config["networks"]["hidden_sizes"] == [16, 16] and config["loss"]["alpha"] == 300.0
+    assert config["trainer"]["compile"] is True  # the default trains a torch.compile'd loss
     assert "metrics" in capsys.readouterr().out
 
 

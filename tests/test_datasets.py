@@ -75,11 +75,17 @@ def test_action_mapping_both_ways():
     unit = normalize_actions(action, low, high)
     assert np.allclose(unit, [[-1, -1], [0, 0], [0.5, 1]])
     assert np.allclose(denormalize_actions(unit, low, high), action)
-    from torchrl_pql.evaluate import ActionToEnv
+    from tensordict import TensorDict
+    from torchrl.modules import OneStepPolicy
 
-    torch.testing.assert_close(
-        ActionToEnv(low, high)(torch.tensor(unit, dtype=torch.float32)), torch.tensor(action, dtype=torch.float32)
-    )
+    from torchrl_pql.evaluate import EvalPolicy
+
+    for row_unit, row_env in zip(unit, action):  # a one-step policy that always outputs row_unit
+        network = torch.nn.Linear(4 + 2, 2)
+        torch.nn.init.zeros_(network.weight)
+        network.bias.data = torch.tensor(row_unit, dtype=torch.float32)
+        out = EvalPolicy(OneStepPolicy(network, 2, in_keys=["observation"]), low, high)(TensorDict(observation=torch.zeros(4)))
+        torch.testing.assert_close(out["action"], torch.tensor(row_env, dtype=torch.float32))
 
 
 def _write_bad(path, **changes):

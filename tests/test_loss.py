@@ -271,7 +271,7 @@ def test_torch_compile_matches_eager(networks, batch, monkeypatch):
 
 
 def test_jacobian_batch_fraction_uses_the_first_rows(networks, batch):
-    loss = PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=0.25, reduction="none")
+    loss = PQLLoss.from_variant("pql", *networks, jacobian_regularizer={"batch_fraction": 0.25}, reduction="none")
     loss.make_value_estimator(gamma=0.99)
 
     def pde(td):
@@ -285,7 +285,7 @@ def test_jacobian_batch_fraction_uses_the_first_rows(networks, batch):
     first["observation"][0] += 1.0
     assert torch.equal(pde(later), base)  # a row outside the sub-batch does not count
     assert not torch.equal(pde(first), base)
-    total = PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=0.25)(batch.clone())
+    total = PQLLoss.from_variant("pql", *networks, jacobian_regularizer={"batch_fraction": 0.25})(batch.clone())
     total["loss_pde"].backward()
     assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)
 
@@ -295,7 +295,7 @@ def test_jacobian_batch_fraction_is_unbiased(networks):
     # equals the full-batch estimate's: a z-test on the difference of the means.
     torch.manual_seed(0)
     td = make_batch(batch=16)
-    losses = {f: PQLLoss.from_variant("pql", *networks, jacobian_batch_fraction=f) for f in (1.0, 0.25)}
+    losses = {f: PQLLoss.from_variant("pql", *networks, jacobian_regularizer={"batch_fraction": f}) for f in (1.0, 0.25)}
     draws = {f: [] for f in losses}
     with torch.no_grad():
         for _ in range(1500):

@@ -1,29 +1,50 @@
-"""Evaluation through TorchRL: the dataset's environment as a TorchRL env, the
-one-step policy as a TensorDict module, episodes by ``env.rollout``."""
+"""Evaluation through torchrl's :class:`~torchrl.collectors.Evaluator`: the dataset's
+environment as a TorchRL env, the one-step policy with fresh N(0, I) noise per step
+(as FQL evaluates), episodes collected by the Evaluator's collector."""
 from __future__ import annotations
+
+import copy
 
 import gymnasium
 import numpy as np
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Evaluator
 from torchrl.envs import DoubleToFloat, TransformedEnv
-from torchrl.envs.libs.gym import GymWrapper
 from torchrl.envs.gym_like import default_info_dict_reader
+from torchrl.envs.libs.gym import GymWrapper
+from torchrl.modules import OneStepPolicy
 
 from torchrl_pql.data.datasets import OfflineDataset, denormalize_actions
 
 
-class ActionToEnv(nn.Module):
-    """Maps policy actions in [-1, 1] to the environment's bounds."""
+class EvalPolicy(TensorDictModuleBase):
+    """The one-step policy for evaluation: fresh N(0, I) noise per step, actions in env units.
 
-    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+    It holds a copy of a :class:`~torchrl.modules.OneStepPolicy`'s ``module`` under
+    the same name, so the training actor's weights (``TensorDict.from_module``)
+    load into it by name. Its noise comes from a generator of its own: evaluation,
+    in the training thread or in the Evaluator's, never draws from the global torch
+    RNG, so training's random stream (and exact resume) is untouched.
+    """
+
+    def __init__(self, actor_network: OneStepPolicy, low, high, *, seed: int = 0) -> None:
         super().__init__()
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+        if not isinstance(actor_network, OneStepPolicy):
+            raise TypeError(f"evaluation needs a torchrl OneStepPolicy actor, got {type(actor_network).__name__}")
+        self.module = copy.deepcopy(actor_network.module)
+        self.in_keys, self.out_keys = list(actor_network.in_keys[:1]), list(actor_network.out_keys)
+        self.low = torch.as_tensor(low, dtype=torch.float32)  # plain tensors: not part of the weights
+        self.high = torch.as_tensor(high, dtype=torch.float32)
+        self.generator = torch.Generator().manual_seed(seed)
 
-    def forward(self, action: torch.Tensor) -> torch.Tensor:
-        return denormalize_actions(action, self.low, self.high)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.in_keys[0])
+        noise = torch.randn(*observation.shape[:-1], self.module.action_dim, generator=self.generator)
+        action = self.module(observation, noise.to(observation.device))
+        tensordict.set(self.out_keys[0], denormalize_actions(action, self.low.to(action.device), self.high.to(action.device)))
+        return tensordict
 
 
 class SuccessInfo(gymnasium.Wrapper):
@@ -58,32 +79,53 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
     return env, max_steps or 1000
 
 
-def make_eval_policy(actor_network, dataset: OfflineDataset) -> TensorDictSequential:
-    """One-step policy (fresh N(0, I) noise per step, as FQL evaluates) in env units."""
-    to_env = TensorDictModule(
-        ActionToEnv(dataset.action_low, dataset.action_high), in_keys=["action"], out_keys=["action"]
+def _success(trajectories: TensorDictBase) -> dict[str, float]:
+    """OGBench success (%): the success flag at each episode's last step."""
+    if ("next", "success") not in trajectories.keys(True):
+        return {}
+    mask = trajectories.get(("collector", "mask"))
+    last = mask.reshape(mask.shape[0], -1).sum(-1) - 1
+    flags = trajectories.get(("next", "success")).reshape(mask.shape[0], mask.shape[1])
+    return {"success": 100.0 * flags[torch.arange(mask.shape[0]), last].float().mean().item()}
+
+
+def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0) -> Evaluator:
+    """A torchrl Evaluator of the one-step policy on the dataset's environment.
+
+    It holds its own copy of the policy; :meth:`Evaluator.evaluate` and
+    :meth:`~Evaluator.trigger_eval` load the weights they are given into it.
+    Metrics: ``eval/reward`` (mean return), ``eval/episode_length``, and
+    ``eval/success`` (OGBench, %) or ``eval/normalized_score`` (D4RL reference
+    returns), see :func:`scores`.
+    """
+    _, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
+    return Evaluator(
+        lambda: make_torchrl_env(dataset, seed=seed)[0],
+        policy_factory=lambda env: EvalPolicy(actor_network, dataset.action_low, dataset.action_high, seed=seed),
+        num_trajectories=episodes,
+        max_steps=max_steps,
+        metrics_fn=_success,
+        backend="thread",
+        busy_policy="skip",
     )
-    return TensorDictSequential(actor_network, to_env)
 
 
-@torch.no_grad()
-def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int = 0) -> dict[str, float]:
-    """Runs ``episodes`` episodes; returns the mean return, and the OGBench
-    success rate (%) or the D4RL normalised score where the dataset has one."""
-    env, max_steps = make_torchrl_env(dataset, seed=seed)
-    policy = make_eval_policy(actor_network, dataset)
-    returns, successes, lengths = [], [], []
-    for _ in range(episodes):
-        rollout = env.rollout(max_steps, policy, break_when_any_done=True)
-        returns.append(rollout["next", "reward"].sum().item())
-        lengths.append(rollout.shape[0])
-        if ("next", "success") in rollout.keys(True):
-            successes.append(float(rollout["next", "success"][-1].item()))
-    env.close()
-    result = {"return": float(np.mean(returns)), "episode_length": float(np.mean(lengths))}
-    if successes:
-        result["success"] = 100.0 * float(np.mean(successes))
+def scores(result: dict, dataset: OfflineDataset) -> dict[str, float]:
+    """An Evaluator result as the numbers we report: return, episode length, and
+    success (%) or the D4RL normalised score (100 = expert reference) where they exist."""
+    out = {"return": float(result["eval/reward"]), "episode_length": float(result["eval/episode_length"])}
+    if "eval/success" in result:
+        out["success"] = float(result["eval/success"])
     if dataset.ref_scores is not None:
         low, high = dataset.ref_scores
-        result["normalized_score"] = 100.0 * (result["return"] - low) / (high - low)
-    return result
+        out["normalized_score"] = 100.0 * (out["return"] - low) / (high - low)
+    return out
+
+
+def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int = 0) -> dict[str, float]:
+    """Blocking evaluation of ``episodes`` episodes (what ``torchrl-pql eval`` runs)."""
+    evaluator = make_evaluator(dataset, actor_network, episodes=episodes, seed=seed)
+    try:
+        return scores(evaluator.evaluate(Evaluator.extract_weights(actor_network)), dataset)
+    finally:
+        evaluator.shutdown()

@@ -130,43 +130,30 @@ class PQLLoss(FQLLoss):
         actor_network,
         qvalue_network,
         *,
-        jacobian_weight: float = 0.015,
-        num_probes: int | None = None,
-        estimator: str = "hutchinson",
-        probe: str = "gaussian",
-        regularizer_time: str = "uniform",
-        jacobian_batch_fraction: float = 1.0,
-        jacobian_per_coordinate: bool = True,
-        beta_alpha: float = 3.0,
-        beta_beta: float | None = None,
-        weighting: str = "paper",
+        time_sampler: dict | None = None,
+        jacobian_regularizer: dict | None = None,
         **kwargs,
     ) -> PQLLoss:
         """Builds one of the paper's variants: ``"pql"``, ``"no_pde"`` (PQL-PDE),
         ``"uniform_time"`` (PQL-Beta), ``"divergence"`` (PQL with Div) or ``"fql"``.
 
-        ``num_probes=None`` means 1 probe, or 2 for ``"divergence"`` (the least
-        its unbiased estimate needs). Other keyword arguments go to the
-        constructor.
+        ``time_sampler`` and ``jacobian_regularizer`` are keyword arguments of
+        :class:`BetaTimeSampler` and :class:`JacobianRegularizer` (their defaults
+        otherwise); the variant decides which of the two exist and the penalty.
+        ``num_probes`` missing or ``None`` means 1 probe, or 2 for
+        ``"divergence"`` (the least its unbiased estimate needs). Other keyword
+        arguments go to the constructor.
         """
         if variant not in VARIANTS:
             raise ValueError(f"PQLLoss: unknown variant {variant!r}; choose one of {sorted(VARIANTS)}")
         spec = VARIANTS[variant]
-        sampler = BetaTimeSampler(beta_alpha, beta_beta, weighting) if spec["beta_time"] else None
+        sampler = BetaTimeSampler(**(time_sampler or {})) if spec["beta_time"] else None
         regularizer = None
         if spec["penalty"] is not None:
-            if num_probes is None:
-                num_probes = 2 if spec["penalty"] == "divergence" else 1
-            regularizer = JacobianRegularizer(
-                jacobian_weight,
-                num_probes=num_probes,
-                estimator=estimator,
-                probe=probe,
-                penalty=spec["penalty"],
-                time=regularizer_time,
-                batch_fraction=jacobian_batch_fraction,
-                per_coordinate=jacobian_per_coordinate,
-            )
+            options = dict(jacobian_regularizer or {})
+            if options.get("num_probes") is None:
+                options["num_probes"] = 2 if spec["penalty"] == "divergence" else 1
+            regularizer = JacobianRegularizer(**options, penalty=spec["penalty"])
         return cls(
             flow_policy,
             actor_network,

@@ -1,6 +1,7 @@
 """Per-task settings, as data: FQL's published values (its README) plus PQL's.
 
-Each entry is ``(glob pattern over the dataset name, overrides)``; every
+Each entry is ``(glob pattern over the dataset name, overrides)``, overrides keyed
+by dotted config paths (``torchrl_pql.config``); every
 matching entry applies, in order, so later, more specific entries win.
 Dataset names are the resolved ones: ``ogbench:<singletask name>`` or
 ``minari:<id>``.
@@ -9,43 +10,44 @@ from __future__ import annotations
 
 from fnmatch import fnmatch
 
-# PQL's own settings (lambda = 0.015, Beta(3, 3); paper Table 7) are TrainConfig's defaults.
+# PQL's own settings (lambda = 0.015, Beta(3, 3); paper Table 7) are the config's defaults.
+# Keys are dotted paths of torchrl_pql.config.PQLConfig.
 
 TASK_PRESETS: list[tuple[str, dict]] = [
     # OGBench (FQL README)
-    ("ogbench:antmaze-*", {"alpha": 10.0, "q_aggregation": "min"}),
-    ("ogbench:antmaze-giant-*", {"discount": 0.995}),
-    ("ogbench:humanoidmaze-*", {"alpha": 30.0, "discount": 0.995}),
-    ("ogbench:antsoccer-*", {"alpha": 10.0, "discount": 0.995}),
-    ("ogbench:cube-single-*", {"alpha": 300.0}),
-    ("ogbench:cube-double-*", {"alpha": 300.0}),
-    ("ogbench:scene-*", {"alpha": 300.0}),
-    ("ogbench:puzzle-3x3-*", {"alpha": 1000.0}),
-    ("ogbench:puzzle-4x4-*", {"alpha": 1000.0}),
+    ("ogbench:antmaze-*", {"loss.alpha": 10.0, "loss.q_aggregation": "min"}),
+    ("ogbench:antmaze-giant-*", {"loss.gamma": 0.995}),
+    ("ogbench:humanoidmaze-*", {"loss.alpha": 30.0, "loss.gamma": 0.995}),
+    ("ogbench:antsoccer-*", {"loss.alpha": 10.0, "loss.gamma": 0.995}),
+    ("ogbench:cube-single-*", {"loss.alpha": 300.0}),
+    ("ogbench:cube-double-*", {"loss.alpha": 300.0}),
+    ("ogbench:scene-*", {"loss.alpha": 300.0}),
+    ("ogbench:puzzle-3x3-*", {"loss.alpha": 1000.0}),
+    ("ogbench:puzzle-4x4-*", {"loss.alpha": 1000.0}),
     # D4RL through Minari: 500k gradient steps (paper Table 7)
-    ("minari:D4RL/*", {"steps": 500_000}),
-    ("minari:D4RL/antmaze/*", {"alpha": 10.0}),
-    ("minari:D4RL/antmaze/large-*", {"alpha": 3.0}),
+    ("minari:D4RL/*", {"trainer.steps": 500_000}),
+    ("minari:D4RL/antmaze/*", {"loss.alpha": 10.0}),
+    ("minari:D4RL/antmaze/large-*", {"loss.alpha": 3.0}),
     # Adroit: q_aggregation min, alpha per task
-    ("minari:D4RL/pen/*", {"q_aggregation": "min"}),
-    ("minari:D4RL/door/*", {"q_aggregation": "min", "alpha": 30000.0}),
-    ("minari:D4RL/hammer/*", {"q_aggregation": "min"}),
-    ("minari:D4RL/relocate/*", {"q_aggregation": "min"}),
-    ("minari:D4RL/pen/human-*", {"alpha": 10000.0}),
-    ("minari:D4RL/pen/cloned-*", {"alpha": 10000.0}),
-    ("minari:D4RL/pen/expert-*", {"alpha": 3000.0}),
-    ("minari:D4RL/hammer/human-*", {"alpha": 30000.0}),
-    ("minari:D4RL/hammer/expert-*", {"alpha": 30000.0}),
-    ("minari:D4RL/hammer/cloned-*", {"alpha": 10000.0}),
-    ("minari:D4RL/relocate/human-*", {"alpha": 10000.0}),
-    ("minari:D4RL/relocate/cloned-*", {"alpha": 30000.0}),
-    ("minari:D4RL/relocate/expert-*", {"alpha": 30000.0}),
+    ("minari:D4RL/pen/*", {"loss.q_aggregation": "min"}),
+    ("minari:D4RL/door/*", {"loss.q_aggregation": "min", "loss.alpha": 30000.0}),
+    ("minari:D4RL/hammer/*", {"loss.q_aggregation": "min"}),
+    ("minari:D4RL/relocate/*", {"loss.q_aggregation": "min"}),
+    ("minari:D4RL/pen/human-*", {"loss.alpha": 10000.0}),
+    ("minari:D4RL/pen/cloned-*", {"loss.alpha": 10000.0}),
+    ("minari:D4RL/pen/expert-*", {"loss.alpha": 3000.0}),
+    ("minari:D4RL/hammer/human-*", {"loss.alpha": 30000.0}),
+    ("minari:D4RL/hammer/expert-*", {"loss.alpha": 30000.0}),
+    ("minari:D4RL/hammer/cloned-*", {"loss.alpha": 10000.0}),
+    ("minari:D4RL/relocate/human-*", {"loss.alpha": 10000.0}),
+    ("minari:D4RL/relocate/cloned-*", {"loss.alpha": 30000.0}),
+    ("minari:D4RL/relocate/expert-*", {"loss.alpha": 30000.0}),
     # D4RL gym-mujoco: FQL publishes no alpha; its README recommends normalize_q_loss
     # and a search over alpha in {0.03, 0.1, 0.3, 1, 3, 10}.
-    ("minari:mujoco/*", {"normalize_q_loss": True}),
-    ("minari:D4RL/halfcheetah/*", {"normalize_q_loss": True}),
-    ("minari:D4RL/hopper/*", {"normalize_q_loss": True}),
-    ("minari:D4RL/walker2d/*", {"normalize_q_loss": True}),
+    ("minari:mujoco/*", {"loss.normalize_q_loss": True}),
+    ("minari:D4RL/halfcheetah/*", {"loss.normalize_q_loss": True}),
+    ("minari:D4RL/hopper/*", {"loss.normalize_q_loss": True}),
+    ("minari:D4RL/walker2d/*", {"loss.normalize_q_loss": True}),
 ]
 
 
@@ -56,3 +58,19 @@ def task_preset(dataset_name: str) -> dict:
         if fnmatch(dataset_name, pattern):
             merged.update(overrides)
     return merged
+
+
+# The embedded default (`torchrl-pql train` with no dataset): OGBench's cube-single play
+# procedure for the first EMBEDDED_EPISODES episodes, then these settings on top of the
+# cube preset. Sized for 2 CPU cores; benchmarks/README.md has how it was chosen.
+EMBEDDED_ENV = "cube-single"
+EMBEDDED_EPISODES = 300
+EMBEDDED_DEFAULT: dict = {
+    "networks.hidden_sizes": [256, 256],
+    "trainer.steps": 30_000,
+    "eval.interval": 10_000,
+    "eval.episodes": 25,
+    "trainer.checkpoint_interval": 10_000,
+    "logger.interval": 500,
+    "trainer.compile": True,
+}

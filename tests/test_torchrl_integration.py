@@ -8,7 +8,7 @@ from torchrl.trainers.algorithms import FQLTrainer
 
 from conftest import ACT, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
-from torchrl_pql.configs import PQLLossConfig, make_pql_loss
+from torchrl_pql.config import PQLLossConfig, make_pql_loss
 
 
 def make_buffer(n=256):
@@ -59,7 +59,7 @@ def test_fql_trainer_runs_pql_unchanged():
 
 def test_hydra_config_is_registered():
     with initialize(version_base=None, config_path=None):
-        cfg = compose(overrides=["+loss=pql", "loss.variant=divergence", "loss.jacobian_weight=0.02", "loss.gamma=0.9"])
+        cfg = compose(overrides=["+loss=pql", "loss.variant=divergence", "loss.jacobian_regularizer.weight=0.02", "loss.gamma=0.9"])
     assert cfg.loss.variant == "divergence"
     flow, actor, critics = make_pql_networks(OBS, ACT, hidden_sizes=[16])
     loss = instantiate(cfg.loss, flow_policy=flow, actor_network=actor, qvalue_network=critics)
@@ -71,7 +71,7 @@ def test_hydra_config_is_registered():
 
 def test_config_defaults_are_the_papers():
     cfg = PQLLossConfig()
-    assert (cfg.variant, cfg.jacobian_weight, cfg.beta_alpha, cfg.weighting) == ("pql", 0.015, 3.0, "paper")
+    assert (cfg.variant, cfg.jacobian_regularizer.weight, cfg.time_sampler.alpha, cfg.time_sampler.weighting) == ("pql", 0.015, 3.0, "paper")
     flow, actor, critics = make_pql_networks(OBS, ACT, hidden_sizes=[8])
     loss = make_pql_loss(flow_policy=flow, actor_network=actor, qvalue_network=critics)
     assert loss.time_sampler.alpha == 3.0 and loss.time_sampler.weighting == "paper"

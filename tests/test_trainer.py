@@ -1,5 +1,5 @@
-"""The training loop's guarantees: exact resume, atomic and verified checkpoints,
-non-finite values stop the run, signals checkpoint, large lambda stays finite."""
+"""The trainer's guarantees (torchrl FQLTrainer + PQL's hooks): exact resume, atomic and
+verified checkpoints, non-finite values stop the run, signals checkpoint, large lambda stays finite."""
 import math
 import os
 import signal
@@ -11,22 +11,43 @@ import pytest
 import torch
 
 from conftest import synthetic_dataset
-from torchrl_pql.train import (
-    NonFiniteError,
-    TrainConfig,
-    checkpoint_files,
-    load_latest_checkpoint,
-    save_checkpoint,
-    train,
-)
+from torchrl.checkpoint import Checkpoint
+
+from torchrl_pql.config import PQLConfig, apply, leaves
+from torchrl_pql.trainer import CHECKPOINTS, NonFiniteError, restore_latest, train, BestCheckpointRotation
+
+
+# the short names users type as flags (steps, lr, compile, ...) -> dotted config paths
+SHORT = {(f.metadata["flag"] or f.name).replace("-", "_"): path for path, f in leaves()}
 
 
 def config(run_dir, **kw):
-    base = dict(
-        dataset="synthetic", hidden_sizes=(16, 16), batch_size=32, steps=20, eval_episodes=0,
-        log_interval=1, checkpoint_interval=10, run_dir=str(run_dir), progress=False, alpha=10.0,
-    )
-    return TrainConfig(**{**base, **kw})
+    base = {
+        "data.dataset": "synthetic", "networks.hidden_sizes": [16, 16], "data.batch_size": 32, "trainer.steps": 20,
+        "eval.episodes": 0, "logger.interval": 1, "trainer.checkpoint_interval": 10, "trainer.run_dir": str(run_dir),
+        "logger.progress": False, "loss.alpha": 10.0,
+    }
+    return apply(PQLConfig(), {**base, **{SHORT.get(k, k): v for k, v in kw.items()}})
+
+
+def checkpoint_files(run_dir):
+    """Checkpoints of a run, newest first."""
+    return list(reversed(BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=2).checkpoints()))
+
+
+def load_latest_checkpoint(run_dir, log=print):
+    """The newest readable checkpoint's step and loss state, through the trainer's restore."""
+    import json
+
+    from conftest import synthetic_dataset
+    from torchrl_pql.config import from_dict
+    from torchrl_pql.trainer import build_loss
+
+    loss = build_loss(from_dict(json.loads((run_dir / "config.json").read_text())), synthetic_dataset())
+    path = restore_latest(Checkpoint(loss_module=loss), BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=2), log=log)
+    if path is None:
+        return None
+    return {"step": Checkpoint.manifest(path)["metadata"]["step"], "loss": loss.state_dict(), "path": path}
 
 
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
@@ -38,8 +59,8 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     for a, b in zip(full["train"][10:], resumed["train"][10:]):
         for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "grad_norm"):
             assert a[key] == b[key], (a["step"], key)
-    final_a = torch.load(tmp_path / "full" / "checkpoint-20.pt", weights_only=False)["loss"]
-    final_b = torch.load(tmp_path / "split" / "checkpoint-20.pt", weights_only=False)["loss"]
+    final_a = load_latest_checkpoint(tmp_path / "full")["loss"]
+    final_b = load_latest_checkpoint(tmp_path / "split")["loss"]
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
 
 
@@ -47,27 +68,39 @@ def test_corrupt_checkpoint_falls_back_to_the_previous(tmp_path):
     data = synthetic_dataset()
     train(config(tmp_path, steps=20), data)
     files = checkpoint_files(tmp_path)
-    assert [f.name for f in files] == ["checkpoint-20.pt", "checkpoint-10.pt"]
-    files[0].write_bytes(files[0].read_bytes()[:1000])  # truncated
+    assert [f.name for f in files] == ["checkpoint-000000000020", "checkpoint-000000000010"]
+    damaged = max((p for p in files[0].rglob("*") if p.is_file() and "loss_module" in str(p)), key=lambda p: p.stat().st_size)
+    damaged.write_bytes(damaged.read_bytes()[:1000])  # truncated
     messages = []
     payload = load_latest_checkpoint(tmp_path, log=messages.append)
     assert payload["step"] == 10
-    assert "checkpoint-20.pt" in messages[0] and "corrupt or truncated" in messages[0]
+    assert "checkpoint-000000000020" in messages[0] and "corrupt or truncated" in messages[0]
     resumed = train(config(tmp_path, steps=12), data, resume=True, log=messages.append)
     assert resumed["train"][-1]["step"] == 12
 
 
-def test_atomic_write_keeps_the_old_file_on_a_crash(tmp_path, monkeypatch):
-    path = tmp_path / "checkpoint-1.pt"
-    save_checkpoint(path, {"step": 1})
+def test_atomic_write_keeps_the_old_file_on_a_crash(tmp_path):
+    # torchrl's Checkpoint stages a save and renames it into place: a crash mid-save leaves the old one.
+    class Crashing(torch.nn.Linear):
+        crash = False
 
-    def crash(*args, **kwargs):
-        raise OSError("disk full")
+        def state_dict(self, *args, **kwargs):
+            if self.crash:
+                raise OSError("disk full")
+            return super().state_dict(*args, **kwargs)
 
-    monkeypatch.setattr(torch, "save", crash)
-    with pytest.raises(OSError):
-        save_checkpoint(path, {"step": 2})
-    assert torch.load(path, weights_only=False)["step"] == 1
+    module = Crashing(2, 1)
+    rotation = BestCheckpointRotation(tmp_path, keep_last=2)
+    checkpoint = Checkpoint(model=module, run_state={"step": 1})
+    first = rotation.save(checkpoint, step=1, metadata={"step": 1})
+    module.crash = True
+    with pytest.raises(OSError, match="disk full"):
+        rotation.save(checkpoint, step=2, metadata={"step": 2})
+    assert rotation.checkpoints() == (first,) and not [p for p in tmp_path.iterdir() if p != first]
+    module.crash = False
+    restored = Crashing(2, 1)
+    Checkpoint(model=restored).load(first, components=["model"])
+    assert torch.equal(restored.weight, module.weight)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
@@ -78,7 +111,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     payload = load_latest_checkpoint(tmp_path)
     assert payload["step"] == 10
     assert all(torch.isfinite(v).all() for v in payload["loss"].values() if v.is_floating_point())
-    assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-10.pt"]
+    assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-000000000010"]
 
 
 @pytest.mark.parametrize("weight", [0.015, 1.0, 10.0])
@@ -108,9 +141,9 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
     script = (
         "import sys; sys.path.insert(0, %r)\n"
         "from conftest import synthetic_dataset\n"
-        "from torchrl_pql.train import TrainConfig, train, Interrupted\n"
-        "cfg = TrainConfig(dataset='synthetic', hidden_sizes=(16,), batch_size=32, steps=10**7, eval_episodes=0,"
-        " log_interval=10**6, checkpoint_interval=10**6, run_dir=%r, progress=False)\n"
+        "from test_trainer import config\n"
+        "from torchrl_pql.trainer import train, Interrupted\n"
+        "cfg = config(%r, hidden_sizes=[16], steps=10**7, log_interval=10**6, checkpoint_interval=10**6)\n"
         "print('started', flush=True)\n"
         "try:\n    train(cfg, synthetic_dataset())\nexcept Interrupted as e:\n    print('interrupted', e, flush=True); sys.exit(130)\n"
     ) % (os.path.dirname(__file__), str(tmp_path))
@@ -139,7 +172,7 @@ def test_loggers_write_offline(tmp_path, kind, monkeypatch):
 
 
 def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
-    import torchrl_pql.train as train_module
+    import torchrl_pql.trainer as train_module
 
     train(config(tmp_path, steps=10), synthetic_dataset())
     before = load_latest_checkpoint(tmp_path)["loss"]
@@ -185,7 +218,7 @@ def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
     # torch's threads copy the setting when they start: set first, it covers all of them.
     code = (
         "import torch\n"
-        "from torchrl_pql.train import flush_denormals\n"
+        "from torchrl_pql.trainer import flush_denormals\n"
         "torch.set_num_threads(2)\n"
         "print(flush_denormals())\n"
     )
@@ -194,7 +227,7 @@ def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
 
 
 def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
-    import torchrl_pql.train as train_module
+    import torchrl_pql.trainer as train_module
 
     calls = []
     monkeypatch.setattr(train_module, "flush_denormals", lambda: calls.append(1) or 1.0)

@@ -1,0 +1,303 @@
+"""The one configuration of a PQL run: nested dataclasses named like the constructors' arguments.
+
+Each hyperparameter is declared once, here, with its default and help. The
+command line (``torchrl_pql.cli``), Hydra (``ConfigStore``: ``loss=pql`` and
+the whole run as ``pql``) and the Python API derive from it, and
+``tests/test_config.py`` checks every default against the constructor it
+feeds (``inspect.signature``).
+
+- ``loss``: :class:`PQLLossConfig`, torchrl's ``FQLLossConfig`` plus the variant,
+  ``time_sampler`` (:class:`~torchrl_pql.BetaTimeSampler`) and
+  ``jacobian_regularizer`` (:class:`~torchrl_pql.JacobianRegularizer`);
+- ``networks``: :func:`~torchrl_pql.make_pql_networks`;
+- ``optim``, ``data``, ``eval``, ``logger``, ``trainer``: the optimizer, the
+  dataset and replay sampling, evaluation, logging and the training run.
+
+Overrides are OmegaConf dot-lists (``loss.jacobian_regularizer.weight=0.01``),
+as in a Hydra application; presets (``torchrl_pql.presets``) are such
+overrides, as data.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from torchrl.trainers.algorithms.configs.objectives import FQLLossConfig
+
+from torchrl_pql.jacobian import ESTIMATORS, PROBES, TIMES
+from torchrl_pql.loss import PQLLoss, VARIANTS
+from torchrl_pql.networks import ACTIVATIONS, PAPER_HIDDEN_SIZES
+from torchrl_pql.time_sampler import WEIGHTINGS
+
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+LOGGERS = ("csv", "wandb", "tensorboard", "none")
+OPTIMIZERS = ("adam", "adamw")
+EVAL_MODES = ("sync", "async")
+
+
+def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = ()):
+    """A config field with its help, its allowed values and its command-line flag(s).
+
+    ``flag`` is the short ``--flag`` users type (default: the field name); the
+    dotted path always works as an override. Mutable defaults are copied.
+    """
+    metadata = {"help": help, "choices": tuple(choices) if choices else None, "flag": flag, "aliases": aliases}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+@dataclass
+class TimeSamplerConfig:
+    """:class:`~torchrl_pql.BetaTimeSampler`: t ~ Beta(alpha, beta), BC weight w_t (eq. 11)."""
+
+    alpha: float = arg(3.0, "Beta(a, b) time sampling: a (paper: 3; 1 is uniform)", flag="beta-alpha")
+    beta: Optional[float] = arg(None, "Beta(a, b): b (default: equal to a)", flag="beta-beta")
+    weighting: str = arg("paper", "BC weight w_t", choices=WEIGHTINGS)
+
+
+@dataclass
+class JacobianRegularizerConfig:
+    """:class:`~torchrl_pql.JacobianRegularizer`: lambda E||du/da_t||_F^2 by Hutchinson probes (eq. 7, 9)."""
+
+    weight: float = arg(0.015, "lambda of the Jacobian penalty (eq. 7)", flag="jacobian-weight")
+    num_probes: Optional[int] = arg(None, "Hutchinson probes per sample (default: 1; 2 for divergence)")
+    estimator: str = arg("hutchinson", "penalty estimator", choices=ESTIMATORS)
+    probe: str = arg("gaussian", "Hutchinson probe distribution", choices=PROBES)
+    time: str = arg("uniform", "where the penalty is evaluated: uniform t (section 4.2) or shared with the BC term (Algorithm 1)",
+                    choices=TIMES, flag="regularizer-time")
+    batch_fraction: float = arg(1.0, "share of the batch the penalty is estimated on (1 = all)", flag="jacobian-batch-fraction")
+    per_coordinate: bool = arg(True, "average the penalty over action coordinates like the flow loss", flag="jacobian-per-coordinate")
+
+
+@dataclass
+class PQLLossConfig(FQLLossConfig):
+    """Hydra configuration of :class:`~torchrl_pql.PQLLoss`: torchrl's ``FQLLossConfig`` plus PQL's pieces."""
+
+    variant: str = arg("pql", "the method or one of the paper's ablations", choices=VARIANTS)
+    num_qvalue_nets: int = arg(2, "critics")
+    alpha: float = arg(10.0, "distillation weight (FQL's per-task value by preset)")
+    q_aggregation: str = arg("mean", "aggregation of the target critics", choices=("mean", "min"))
+    normalize_q_loss: bool = arg(False, "divide the actor's Q loss by the detached mean |Q|")
+    gamma: float = arg(0.99, "discount", aliases=("discount",))
+    time_sampler: TimeSamplerConfig = field(default_factory=TimeSamplerConfig)
+    jacobian_regularizer: JacobianRegularizerConfig = field(default_factory=JacobianRegularizerConfig)
+    _target_: str = "torchrl_pql.config.make_pql_loss"
+
+
+@dataclass
+class NetworksConfig:
+    """:func:`~torchrl_pql.make_pql_networks` (paper Table 7; FQL's initialisation)."""
+
+    hidden_sizes: list = arg(list(PAPER_HIDDEN_SIZES), "MLP widths of every network")
+    activation: str = arg("gelu", "gelu (exact) or gelu_tanh (FQL's; slower on CPU)", choices=ACTIVATIONS)
+    num_flow_steps: int = arg(10, "Euler steps of the flow policy", flag="flow-steps")
+
+
+@dataclass
+class OptimConfig:
+    """One optimizer over every network, as in FQL."""
+
+    name: str = arg("adamw", "adamw (the paper) or adam (FQL)", choices=OPTIMIZERS, flag="optimizer")
+    lr: float = arg(3e-4, "learning rate")
+    weight_decay: float = arg(0.0, "weight decay")
+
+
+@dataclass
+class DataConfig:
+    """The dataset and how it is sampled."""
+
+    dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id> or an OGBench .npz path")
+    task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
+    batch_size: int = arg(256, "transitions per gradient step")
+    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation of the one-step policy through torchrl's ``Evaluator``."""
+
+    interval: int = arg(100_000, "gradient steps between evaluations", flag="eval-interval")
+    episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes")
+    mode: str = arg("sync", "sync pauses training; async evaluates in a thread while training goes on",
+                    choices=EVAL_MODES, flag="eval-mode")
+
+
+@dataclass
+class LoggerConfig:
+    """Scalars (torchrl loggers), the progress bar and ``metrics.json``."""
+
+    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger")
+    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval")
+    progress: bool = arg(True, "show a progress bar")
+
+
+@dataclass
+class TrainerConfig:
+    """The run: torchrl's ``FQLTrainer`` with PQL's hooks."""
+
+    steps: int = arg(1_000_000, "gradient steps (offline)")
+    seed: int = arg(0, "seed of torch, NumPy and Python")
+    device: str = arg("cpu", "torch device")
+    tau: float = arg(0.005, "target critic Polyak rate")
+    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints")
+    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)")
+    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go")
+    threads: Optional[int] = arg(None, "torch CPU threads")
+    compile: bool = arg(False, "torch.compile the loss (eager if inductor fails)")
+    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES)
+    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)")
+
+
+@dataclass
+class PQLConfig:
+    """A whole PQL run."""
+
+    loss: PQLLossConfig = field(default_factory=PQLLossConfig)
+    networks: NetworksConfig = field(default_factory=NetworksConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+
+# ----------------------------------------------------------------------------- leaves, overrides, checks
+
+
+def leaves(cls=PQLConfig, prefix: str = ""):
+    """``(dotted path, dataclasses.Field)`` of every user-settable field, in declaration order."""
+    for f in dataclasses.fields(cls):
+        if f.name.startswith("_") or f.name in ("flow_policy", "actor_network", "qvalue_network", "reduction"):
+            continue  # Hydra internals, modules passed at build time, and reduction (the trainer needs "mean")
+        if dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None):
+            yield from leaves(f.default_factory, prefix + f.name + ".")
+        elif "help" in f.metadata:
+            yield prefix + f.name, f
+
+
+def apply(cfg: PQLConfig, overrides: dict[str, Any] | list[str]) -> PQLConfig:
+    """``cfg`` with dotted-path overrides (a dict, or Hydra-style ``key=value`` strings), type-checked."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    if isinstance(overrides, dict):
+        overrides = [f"{k}={_dotlist_value(v)}" for k, v in overrides.items()]
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(cfg), OmegaConf.from_dotlist(list(overrides)))
+        result = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as err:
+        raise ValueError(f"config: {str(err).splitlines()[0]}") from None
+    validate(result)
+    return result
+
+
+def _dotlist_value(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(map(str, value)) + "]"
+    return "null" if value is None else str(value)
+
+
+def validate(cfg: PQLConfig) -> None:
+    """Choices and ranges, naming the key at fault (constructors check the rest)."""
+    for path, f in leaves():
+        value = get(cfg, path)
+        choices = f.metadata.get("choices")
+        if choices and value not in choices:
+            raise ValueError(f"config: {path} must be one of {list(choices)}, got {value!r}")
+    positive = ("trainer.steps", "data.batch_size", "logger.interval", "trainer.checkpoint_interval", "eval.interval", "trainer.keep_last")
+    for path in positive:
+        if get(cfg, path) < 1:
+            raise ValueError(f"config: {path} must be positive, got {get(cfg, path)}")
+    if cfg.eval.episodes < 0:
+        raise ValueError(f"config: eval.episodes must be >= 0, got {cfg.eval.episodes}")
+    if not 0 < cfg.loss.gamma <= 1 or not 0 < cfg.trainer.tau <= 1:
+        raise ValueError(f"config: loss.gamma and trainer.tau must be in (0, 1], got {cfg.loss.gamma}, {cfg.trainer.tau}")
+    if cfg.optim.lr <= 0:
+        raise ValueError(f"config: optim.lr must be > 0, got {cfg.optim.lr}")
+    import torch
+
+    try:
+        torch.device(cfg.trainer.device)
+    except RuntimeError as err:
+        raise ValueError(f"config: trainer.device {cfg.trainer.device!r} is not a torch device ({err})") from None
+
+
+def get(cfg, path: str):
+    for part in path.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def to_dict(cfg: PQLConfig) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(values: dict) -> PQLConfig:
+    """The inverse of :func:`to_dict` (a saved ``config.json``), type-checked."""
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PQLConfig), values))
+
+
+# ----------------------------------------------------------------------------- builders
+
+
+def _kwargs(section) -> dict:
+    if dataclasses.is_dataclass(section):
+        return dataclasses.asdict(section)
+    return dict(OmegaConf.to_container(section) if OmegaConf.is_config(section) else section or {})
+
+
+def make_pql_loss(
+    *,
+    variant: str = "pql",
+    gamma: float = 0.99,
+    flow_policy=None,
+    actor_network=None,
+    qvalue_network=None,
+    time_sampler=None,
+    jacobian_regularizer=None,
+    **kwargs,
+) -> PQLLoss:
+    """Builds a PQLLoss variant and its TD(0) value estimator with discount ``gamma``.
+
+    The Hydra target of :class:`PQLLossConfig`; ``time_sampler`` and
+    ``jacobian_regularizer`` are their configs (dataclass, dict or DictConfig).
+    """
+    loss = PQLLoss.from_variant(
+        variant,
+        flow_policy,
+        actor_network,
+        qvalue_network,
+        time_sampler=_kwargs(time_sampler),
+        jacobian_regularizer=_kwargs(jacobian_regularizer),
+        **kwargs,
+    )
+    loss.make_value_estimator(gamma=gamma)
+    return loss
+
+
+def loss_kwargs(cfg: PQLLossConfig) -> dict:
+    """The keyword arguments :func:`make_pql_loss` takes from a loss config (networks aside)."""
+    skip = ("flow_policy", "actor_network", "qvalue_network")
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if not f.name.startswith("_") and f.name not in skip}
+
+
+ConfigStore.instance().store(group="loss", name="pql", node=PQLLossConfig)
+ConfigStore.instance().store(name="pql", node=PQLConfig)
+
+__all__ = [
+    "PQLConfig",
+    "PQLLossConfig",
+    "TimeSamplerConfig",
+    "JacobianRegularizerConfig",
+    "NetworksConfig",
+    "OptimConfig",
+    "DataConfig",
+    "EvalConfig",
+    "LoggerConfig",
+    "TrainerConfig",
+    "apply",
+    "make_pql_loss",
+]
