@@ -76,3 +76,43 @@ def test_config_defaults_are_the_papers():
     loss = make_pql_loss(flow_policy=flow, actor_network=actor, qvalue_network=critics)
     assert loss.time_sampler.alpha == 3.0 and loss.time_sampler.weighting == "paper"
     assert loss.jacobian_regularizer.weight == 0.015 and loss.jacobian_regularizer.time == "uniform"
+
+
+def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
+    # What any TorchRL user writes: the dataset from torchrl's registry, torchrl's modules and
+    # FQLTrainer; of torchrl_pql only the import (which registers "ogbench") and PQLLoss.
+    import shutil
+
+    from torchrl.data.datasets import load_dataset
+    from torchrl.modules import MLP, FlowMatchingPolicy, OneStepPolicy
+    from tensordict.nn import TensorDictModule
+
+    import torchrl_pql
+    from torchrl_pql.data.generate import generate_dataset
+
+    made = generate_dataset("cube-single", tmp_path / "made", episodes=2, workers=1, progress=False)
+    for suffix in ("", "-val"):  # under the official name, as OGBench's downloader saves it
+        shutil.copy(made.with_name(made.stem + suffix + ".npz"), tmp_path / f"cube-single-play-v0{suffix}.npz")
+
+    buffer = load_dataset("ogbench:cube-single-play-singletask-task2-v0", batch_size=32, root=tmp_path)
+    assert isinstance(buffer, torchrl_pql.OGBenchExperienceReplay) and len(buffer) == 2000
+    batch = buffer.sample()
+    obs, act = batch["observation"].shape[-1], batch["action"].shape[-1]
+    assert batch["action"].abs().max() < 1 and batch["next", "reward"].shape == (32, 1)
+
+    torch.manual_seed(0)
+    flow = FlowMatchingPolicy(MLP(in_features=obs + act + 1, out_features=act, num_cells=[32, 32]), act, 10,
+                              in_keys=["observation"], out_keys=["action"])
+    actor = OneStepPolicy(MLP(in_features=obs + act, out_features=act, num_cells=[32, 32]), act,
+                          in_keys=["observation"], out_keys=["action"])
+    critics = [TensorDictModule(MLP(in_features=obs + act, out_features=1, num_cells=[32, 32]),
+                                in_keys=["observation", "action"], out_keys=["state_action_value"])
+               for _ in range(2)]
+    loss = torchrl_pql.PQLLoss(flow, actor, critics)
+    loss.make_value_estimator(gamma=0.99)
+    trainer = FQLTrainer(
+        loss_module=loss, optimizer=torch.optim.Adam(loss.parameters(), 3e-4), replay_buffer=buffer,
+        target_net_updater=SoftUpdate(loss, tau=0.005), offline_steps=5, batch_size=32,
+    )
+    trainer.train()
+    assert trainer.completed_steps == 5 and torch.isfinite(trainer.metrics["loss_pde"])

@@ -235,3 +235,74 @@ def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
     assert calls == [1]
     train(config(tmp_path / "off", steps=2, flush_denormal=False), synthetic_dataset())
     assert calls == [1]
+
+
+class CountingEvaluator:
+    """Stands in for torchrl's Evaluator: records the steps it is asked to evaluate."""
+
+    def __init__(self):
+        self.steps, self.pending = [], False
+
+    def evaluate(self, weights=None, step=None):
+        self.steps.append(step)
+        return {"eval/reward": 0.0, "eval/episode_length": 1.0, "eval/step": step}
+
+    def trigger_eval(self, weights=None, step=None):
+        self.steps.append(step)
+        return True
+
+    def poll(self):
+        return None
+
+    def shutdown(self):
+        pass
+
+
+def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_runs(tmp_path):
+    from torchrl.trainers import EvaluatorHook
+
+    from torchrl_pql.trainer import StepEvaluatorHook, make_trainer
+
+    data = synthetic_dataset()
+    trainer = make_trainer(config(tmp_path / "torchrl", steps=6), data)
+    torchrl_alone = CountingEvaluator()
+    EvaluatorHook(torchrl_alone, every_frames=2).register(trainer)
+    trainer.train()
+    assert torchrl_alone.steps == [0]  # only its end-of-run call, at collected_frames == 0
+
+    trainer = make_trainer(config(tmp_path / "ours", steps=7), data)
+    ours = CountingEvaluator()
+    StepEvaluatorHook(ours, every_steps=2, last_step=7, synchronous=True, dataset=data,
+                      history=trainer.train_log.history, log=lambda m: None).register(trainer)
+    trainer.train()
+    assert ours.steps == [2, 4, 6, 7]
+    assert [r["step"] for r in trainer.train_log.history["eval"]] == [2, 4, 6, 7]
+
+
+def test_keep_best_keeps_the_best_evaluated_checkpoint(tmp_path):
+    from torchrl.checkpoint import CheckpointRotation
+
+    checkpoint = Checkpoint(run_state={"x": 1})
+    with pytest.raises(KeyError, match="eval_score"):  # torchrl alone: every checkpoint needs the metric
+        CheckpointRotation(tmp_path / "torchrl", keep_last=2, keep_best=("eval_score", "max")).save(checkpoint, step=1, metadata={})
+    rotation = BestCheckpointRotation(tmp_path / "ours", keep_last=2, keep_best=("eval_score", "max"))
+    for step, score in [(1, None), (2, 50.0), (3, None), (4, 10.0), (5, None)]:
+        rotation.save(checkpoint, step=step, metadata={} if score is None else {"eval_score": score})
+    assert [p.name[-1] for p in rotation.checkpoints()] == ["2", "4", "5"]
+    assert rotation.best().name.endswith("2")
+
+
+def test_torchrls_rotation_alone_fails_on_a_truncated_newest_checkpoint(tmp_path):
+    from torchrl.checkpoint import CheckpointError
+
+    data = synthetic_dataset()
+    train(config(tmp_path, steps=20), data)
+    newest = checkpoint_files(tmp_path)[0]
+    damaged = max((p for p in newest.rglob("*") if p.is_file() and "loss_module" in str(p)), key=lambda p: p.stat().st_size)
+    damaged.write_bytes(damaged.read_bytes()[:1000])
+    from torchrl_pql.trainer import build_loss
+
+    rotation = BestCheckpointRotation(tmp_path / CHECKPOINTS, keep_last=2)
+    assert rotation.latest() == newest  # torchrl still picks the damaged one ...
+    with pytest.raises(CheckpointError):  # ... and fails on it, where restore_latest falls back
+        rotation.load_latest(Checkpoint(loss_module=build_loss(config(tmp_path), data)))

@@ -3,12 +3,16 @@ from torchrl_pql.jacobian import JacobianRegularizer
 from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import make_pql_networks, mlp
 from torchrl_pql.time_sampler import BetaTimeSampler
+from torchrl_pql.data.datasets import OGBenchExperienceReplay, register as _register_datasets
+
+_register_datasets()  # torchrl.data.datasets.load_dataset("ogbench:<name>")
 
 __version__ = "0.1.0"
 
 __all__ = [
     "BetaTimeSampler",
     "JacobianRegularizer",
+    "OGBenchExperienceReplay",
     "PQLLoss",
     "VARIANTS",
     "make_pql_networks",

@@ -189,7 +189,8 @@ def apply(cfg: PQLConfig, overrides: dict[str, Any] | list[str]) -> PQLConfig:
         merged = OmegaConf.merge(OmegaConf.structured(cfg), OmegaConf.from_dotlist(list(overrides)))
         result = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
-        raise ValueError(f"config: {str(err).splitlines()[0]}") from None
+        key = getattr(err, "full_key", None)
+        raise ValueError(f"config: {key + ': ' if key else ''}{str(err).splitlines()[0]}") from None
     validate(result)
     return result
 

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.datasets import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers import RandomSampler
 
 from torchrl_pql.data.generate import ENVS
@@ -228,6 +229,57 @@ def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> O
     )
 
 
+class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
+    """An OGBench single-task dataset as a TorchRL replay buffer: the ``ogbench`` prefix of
+    :func:`torchrl.data.datasets.load_dataset` (registered by ``import torchrl_pql``).
+
+        >>> from torchrl.data.datasets import load_dataset
+        >>> buffer = load_dataset("ogbench:cube-single-play-singletask-task2-v0", batch_size=256)  # doctest: +SKIP
+        >>> buffer.sample()["action"].shape  # doctest: +SKIP
+        torch.Size([256, 5])
+
+    Transitions have the layout of this module's docstring (rewards relabelled by
+    OGBench for the task, actions in [-1, 1]); ``offline`` is the
+    :class:`OfflineDataset` with the evaluation environment.
+
+    Args:
+        dataset_id (str): an OGBench single-task name (``-taskN`` optional).
+        batch_size (int, optional): default sampling batch size.
+
+    Keyword Args:
+        root (path, optional): directory holding ``<dataset>.npz`` (default
+            ``<data dir>/ogbench``); ignored with ``dataset_path``.
+        dataset_path (path, optional): an OGBench-format ``.npz`` file to read instead.
+        task (int, optional): evaluation task 1-5, overriding the name's.
+        sampler, writer, transform, prefetch: as for any TorchRL replay buffer
+            (default: uniform sampling with replacement).
+    """
+
+    def __init__(self, dataset_id: str, batch_size: int | None = None, *, root=None, dataset_path=None, task: int | None = None,
+                 sampler=None, writer=None, transform=None, prefetch: int | None = None) -> None:
+        self.dataset_id = dataset_id
+        self.root = pathlib.Path(root).expanduser() if root is not None else default_data_dir() / "ogbench"
+        self._path = pathlib.Path(dataset_path).expanduser() if dataset_path is not None else self.root / f"{_parse_ogbench_name(dataset_id)[2]}.npz"
+        self.offline = load_ogbench(dataset_id, self._path, task=task)
+        data = self.offline.data
+        super().__init__(
+            storage=LazyTensorStorage(data.shape[0]), sampler=sampler or RandomSampler(), writer=writer,
+            batch_size=batch_size, transform=transform, prefetch=prefetch,
+        )
+        self.extend(data)
+
+    @property
+    def data_path(self) -> pathlib.Path:
+        return self._path
+
+    @property
+    def data_path_root(self) -> pathlib.Path:
+        return self._path.parent
+
+    def _is_downloaded(self) -> bool:
+        return self._path.exists()
+
+
 # ----------------------------------------------------------------------------- Minari
 
 
@@ -258,7 +310,7 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     then checked equal to what Minari reads.
     """
     import minari
-    from torchrl.data.datasets import MinariExperienceReplay
+    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
 
     where = f"minari:{dataset_id}"
     local = dataset_id in minari.list_local_datasets()
@@ -270,8 +322,8 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         raise DatasetError(f"{where}: Minari could not load it ({type(err).__name__}: {err})") from err
     arrays = _minari_arrays(dataset)
     validate_transitions(arrays, where)
-    replay = MinariExperienceReplay(
-        dataset_id, batch_size=1, root=str(root), download=True, load_from_local_minari=True
+    replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay
+        f"minari:{dataset_id}", batch_size=1, root=str(root), download=True, load_from_local_minari=True
     )
     stored = replay[:]
     expected = {
@@ -333,10 +385,6 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
 # ----------------------------------------------------------------------------- entry point
 
 
-def resolve_ogbench_path(name: str, data_dir: pathlib.Path) -> pathlib.Path:
-    _, _, stem = _parse_ogbench_name(name)
-    return data_dir / "ogbench" / f"{stem}.npz"
-
 
 def load_dataset(
     spec: str,
@@ -345,17 +393,28 @@ def load_dataset(
     task: int | None = None,
     download: bool = True,
 ) -> OfflineDataset:
-    """Loads the dataset a user typed (see the module docstring)."""
+    """Loads the dataset a user typed (see the module docstring) through torchrl's
+    dataset registry: ``ogbench:`` is :class:`OGBenchExperienceReplay`, ``minari:``
+    torchrl's ``MinariExperienceReplay`` (repaired, see :func:`load_minari`); a
+    ``.npz`` path is read by the ``ogbench`` entry as ``dataset_path``."""
+    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
+
     data_dir = default_data_dir() if data_dir is None else pathlib.Path(data_dir).expanduser()
-    if spec.startswith("ogbench:"):
-        name = spec[len("ogbench:"):]
-        return load_ogbench(name, resolve_ogbench_path(name, data_dir), task=task)
     if spec.startswith("minari:"):
         return load_minari(spec[len("minari:"):], root=data_dir / "minari", download=download)
+    if spec.startswith("ogbench:"):
+        return torchrl_load_dataset(spec, root=data_dir / "ogbench", task=task).offline
     path = pathlib.Path(spec).expanduser()
     if path.suffix == ".npz":
         env = next((e for e in sorted(ENVS, key=len, reverse=True) if path.name.startswith(e + "-")), None)
         if env is None:
             raise DatasetError(f"{path}: the file name must start with an OGBench environment ({', '.join(ENVS)})")
-        return load_ogbench(f"{env}-play-singletask-v0", path, task=task)
+        return torchrl_load_dataset(f"ogbench:{env}-play-singletask-v0", dataset_path=path, task=task).offline
     raise DatasetError(f"unknown dataset {spec!r}: use ogbench:<name>, minari:<id> or a path to an OGBench .npz file")
+
+
+def register() -> None:
+    """Registers the ``ogbench`` prefix with torchrl's dataset registry (idempotent)."""
+    from torchrl.data.datasets import register_dataset
+
+    register_dataset("ogbench", OGBenchExperienceReplay, replace=True)
