@@ -35,6 +35,10 @@ PROFILES = {
     # by at most 4.7e-4), so that all runs of the table share it.
     "cpu": {"hidden_sizes": [256, 256], "steps": 20_000, "eval_interval": 5_000, "eval_episodes": 25,
             "activation": "gelu_tanh"},
+    # CPU, the embedded default's settings (its 300 generated episodes, 30k compiled steps), more seeds:
+    # about 8 min a run on 2 cores, one run at a time.
+    "cpu30k": {"hidden_sizes": [256, 256], "steps": 30_000, "eval_interval": 5_000, "eval_episodes": 25,
+               "activation": "gelu", "compile": True},
 }
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
@@ -47,7 +51,7 @@ def run_one(variant, seed, args, profile, threads, runs_dir):
         sys.executable, "-m", "torchrl_pql.cli", "train", args.dataset, "--variant", variant, "--seed", str(seed),
         "--steps", str(profile["steps"]), "--eval-interval", str(profile["eval_interval"]),
         "--eval-episodes", str(profile["eval_episodes"]), "--hidden-sizes", *map(str, profile["hidden_sizes"]),
-        "--activation", profile["activation"],
+        "--activation", profile["activation"], *(["--compile"] if profile.get("compile") else []),
         "--checkpoint-interval", str(profile["eval_interval"]), "--log-interval", "500",
         "--run-dir", str(run_dir), "--threads", str(threads), "--device", args.device, "--no-progress", "--resume",
         *(["--data-dir", args.data_dir] if args.data_dir else []),

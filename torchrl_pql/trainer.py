@@ -5,8 +5,8 @@ CUDA included) and signal handling (``stop_on_signal``) are torchrl's. This modu
 builds the pieces from a :class:`~torchrl_pql.config.PQLConfig` and adds, as
 hooks, what torchrl 0.15 does not do for an offline run:
 
-- :class:`NonFiniteGuard`: stops before the optimizer step on a NaN/inf loss term
-  or gradient norm, naming it and the step;
+- :class:`GuardedOptimizationStepper`: stops before the optimizer step on a NaN/inf
+  loss term or gradient norm, naming it and the step;
 - :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
   losses) to the logger, the progress bar and ``metrics.json``;
 - :class:`StepEvaluatorHook`: torchrl's ``EvaluatorHook`` counted in gradient
@@ -27,7 +27,7 @@ import warnings
 import torch
 from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.objectives import SoftUpdate
-from torchrl.trainers import EvaluatorHook, TrainerHookBase
+from torchrl.trainers import EvaluatorHook, OptimizationStepper, TrainerHookBase
 from torchrl.trainers.algorithms import FQLTrainer
 
 from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
@@ -101,43 +101,37 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
 # ----------------------------------------------------------------------------- hooks
 
 
-class NonFiniteGuard(TrainerHookBase):
-    """Stops the run before a NaN or infinite value reaches the parameters.
+class GuardedOptimizationStepper(OptimizationStepper):
+    """One update as torchrl's ``DefaultOptimizationStepper`` does it (backward of the sum of
+    the ``loss_*`` terms, optimizer step, zero_grad), with no clipping, that stops *before*
+    the optimizer step when a loss term or the gradient norm is NaN or infinite, naming
+    it and the step: no such value reaches the parameters or a checkpoint.
 
-    Loss terms are checked as a ``process_loss`` hook, the gradient norm in an
-    optimizer step pre-hook (after backward, before ``step``): the error names
-    the term and the gradient step, and no checkpoint is written after it.
+    The gradient norm is torch's fused ``get_total_norm`` (torchrl's default sums
+    per-parameter squares in Python, about 5% of a step at ``[256, 256]``;
+    ``benchmarks/trainer_overhead.py`` measures the trainer against a bare loop).
     """
 
-    def __init__(self, trainer: FQLTrainer) -> None:
-        self.trainer = trainer
-        trainer.optimizer.register_step_pre_hook(self.check_gradients)
+    def _fail(self, trainer, message: str):
+        trainer.request_stop("non-finite value")  # no final evaluation on the way out
+        raise NonFiniteError(f"step {trainer.completed_steps}: {message} (not finite)")
 
-    def _fail(self, message: str):
-        self.trainer.request_stop("non-finite value")  # no final evaluation on the way out
-        raise NonFiniteError(f"step {self.trainer.completed_steps}: {message} (not finite)")
-
-    def check_losses(self, batch, losses):
+    def step(self, trainer, sub_batch):
+        losses = trainer.compute_loss(sub_batch)
         keys = [key for key in losses.keys() if key.startswith("loss")]
-        if not torch.isfinite(torch.stack([losses.get(key).detach().sum() for key in keys])).all():
+        total = sum(losses.get(key) for key in keys)
+        if not torch.isfinite(total):
             key = next(k for k in keys if not torch.isfinite(losses.get(k)).all())
-            self._fail(f"loss {key!r} is {losses.get(key).detach().flatten()[:4].tolist()}")
-        return losses
-
-    def check_gradients(self, optimizer, args, kwargs):
-        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
-        norm = torch.nn.utils.get_total_norm(grads)
+            self._fail(trainer, f"loss {key!r} is {losses.get(key).detach().flatten()[:4].tolist()}")
+        total.backward()
+        params = [p for group in trainer.optimizer.param_groups for p in group["params"] if p.grad is not None]
+        norm = torch.nn.utils.get_total_norm([p.grad for p in params])
         if not torch.isfinite(norm):
-            self._fail(f"'gradient norm' is {norm.flatten().tolist()}")
-
-    def state_dict(self):
-        return {}
-
-    def load_state_dict(self, state_dict):
-        pass
-
-    def register(self, trainer, name: str = "non_finite_guard") -> None:
-        trainer.register_op("process_loss", self.check_losses)
+            self._fail(trainer, f"'gradient norm' is {norm.flatten().tolist()}")
+        trainer.optimizer.step()
+        trainer.optimizer.zero_grad(set_to_none=True)
+        losses.set("grad_norm", norm)
+        return losses.detach()
 
 
 class TrainLog(TrainerHookBase):
@@ -164,9 +158,7 @@ class TrainLog(TrainerHookBase):
             return
         start, first = self._window
         row = {"step": step, "steps_per_s": (step - first) / (time.perf_counter() - start)}
-        values = losses.exclude(*[k for k in losses.keys() if k.startswith("grad_norm")])
-        row["grad_norm"] = losses.get("grad_norm_0").item()
-        row.update({key: value.float().mean().item() for key, value in values.items()})
+        row.update({key: value.float().mean().item() for key, value in losses.items()})
         self.history["train"].append(row)
         if self.logger is not None:
             for key, value in row.items():
@@ -300,9 +292,9 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> FQLTr
     logger = make_logger(cfg, run_dir)
     rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
     with warnings.catch_warnings():
-        # torchrl 0.15 announces its own default optimizer/process_loss stages will move to
-        # OptimizationStepper, which FQLTrainer does not take yet; these are the stages it runs.
-        warnings.filterwarnings("ignore", "The '(optimizer|process_loss)' hook stage", FutureWarning)
+        # torchrl 0.15 announces its default optimizer hook will become an OptimizationStepper
+        # (which we use, see GuardedOptimizationStepper) and calls SAC-based trainers experimental.
+        warnings.filterwarnings("ignore", "(The 'optimizer' hook stage|OptimizerHook will be replaced)", FutureWarning)
         warnings.filterwarnings("ignore", "SACTrainer is an experimental", UserWarning)
         trainer = _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log)
     return trainer
@@ -327,7 +319,10 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> FQLT
         checkpoint_metadata=lambda t: _checkpoint_metadata(t, evaluation),
         auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
     )
-    NonFiniteGuard(trainer).register(trainer)
+    # FQLTrainer takes no stepper argument in torchrl 0.15; the Trainer runs one when it is set
+    # (its own default optimizer hook then stays registered but unused).
+    trainer.optimization_stepper = GuardedOptimizationStepper()
+    trainer.optimization_stepper.register(trainer)
     train_log = TrainLog(trainer, interval=cfg.logger.interval, total=cfg.trainer.steps, progress=cfg.logger.progress, logger=logger)
     train_log.register(trainer)
     evaluation = None
