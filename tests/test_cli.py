@@ -112,3 +112,20 @@ def test_unknown_flag_and_unreadable_data_dir(tmp_path):
         capture_output=True, text=True,
     )
     assert result.returncode == 2 and "is not a directory" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_dotted_overrides_and_async_evaluation(data_dir, tmp_path, capsys):
+    # Hydra-style key=value overrides beside the flags; evaluation in the Evaluator's thread.
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    argv = ["train", str(npz), "loss.jacobian_regularizer.weight=0.02", "loss.time_sampler.beta=2.0", "--discount", "0.9",
+            "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "4", "--eval-interval", "2",
+            "--eval-episodes", "1", "--eval-mode", "async", "--checkpoint-interval", "2"]
+    assert main(argv) == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["loss"]["jacobian_regularizer"]["weight"] == 0.02 and config["loss"]["time_sampler"]["beta"] == 2.0
+    assert config["loss"]["gamma"] == 0.9 and config["eval"]["mode"] == "async"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert {r["step"] for r in metrics["eval"]} <= {2, 4} and metrics["eval"], metrics["eval"]
+    assert main(["train", str(npz), "loss.jacobian_regularizer.wieght=1", "--data-dir", str(data_dir)]) == 2
+    assert "loss.jacobian_regularizer.wieght" in capsys.readouterr().err

@@ -64,9 +64,9 @@ def task_preset(dataset_name: str) -> dict:
 # procedure for the first EMBEDDED_EPISODES episodes, then these settings on top of the
 # cube preset. Sized for 2 CPU cores; benchmarks/README.md has how it was chosen.
 EMBEDDED_ENV = "cube-single"
-EMBEDDED_EPISODES = 300
+EMBEDDED_EPISODES = 150
 EMBEDDED_DEFAULT: dict = {
-    "networks.hidden_sizes": [256, 256],
+    "networks.hidden_sizes": [128, 128],
     "trainer.steps": 30_000,
     "eval.interval": 10_000,
     "eval.episodes": 25,

@@ -228,6 +228,10 @@ class StepEvaluatorHook(EvaluatorHook):
         try:
             if not self._trainer._stop_training:
                 self._drain()  # asynchronous results still on their way
+                step = self._trainer.completed_steps
+                if self._last_triggered_frame != step:  # the last step's evaluation was skipped while one ran
+                    self._last_triggered_frame = step
+                    self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
         finally:
             self.evaluator.shutdown()
 
