@@ -35,10 +35,10 @@ PROFILES = {
     # by at most 4.7e-4), so that all runs of the table share it.
     "cpu": {"hidden_sizes": [256, 256], "steps": 20_000, "eval_interval": 5_000, "eval_episodes": 25,
             "activation": "gelu_tanh"},
-    # CPU, the embedded default's settings (its 300 generated episodes, 30k compiled steps), more seeds:
-    # about 8 min a run on 2 cores, one run at a time.
-    "cpu30k": {"hidden_sizes": [256, 256], "steps": 30_000, "eval_interval": 5_000, "eval_episodes": 25,
-               "activation": "gelu", "compile": True},
+    # CPU, the embedded default's settings (its 150 generated episodes, [128, 128], 30k compiled
+    # steps): about 5 min a run on 2 cores, one run at a time.
+    "embedded": {"hidden_sizes": [128, 128], "steps": 30_000, "eval_interval": 5_000, "eval_episodes": 25,
+                 "activation": "gelu", "compile": True},
 }
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
@@ -67,12 +67,16 @@ def run_one(variant, seed, args, profile, threads, runs_dir):
 
 
 def collect(variants, seeds, runs_dir):
+    """Finished runs only (a run without metrics.json is left out and its seed not listed)."""
     table = {}
     for variant in variants:
-        runs = [json.loads((runs_dir / f"{variant}-seed{s}" / "metrics.json").read_text()) for s in seeds]
+        done = [s for s in seeds if (runs_dir / f"{variant}-seed{s}" / "metrics.json").exists()]
+        if not done:
+            continue
+        runs = [json.loads((runs_dir / f"{variant}-seed{s}" / "metrics.json").read_text()) for s in done]
         curves = [[(row["step"], row["success"]) for row in run["eval"]] for run in runs]
         speeds = [statistics.median(r["steps_per_s"] for r in run["train"]) for run in runs]
-        table[variant] = {"curves": curves, "final": [c[-1][1] for c in curves], "steps_per_s": speeds}
+        table[variant] = {"seeds": done, "curves": curves, "final": [c[-1][1] for c in curves], "steps_per_s": speeds}
     return table
 
 
@@ -93,7 +97,7 @@ def to_markdown(result):
         std = statistics.stdev(final) if len(final) > 1 else 0.0
         lines.append(
             f"| {NAMES.get(variant, variant)} | {statistics.mean(final):.1f} ± {std:.1f} | "
-            f"{', '.join(f'{v:.0f}' for v in final)} | {statistics.median(row['steps_per_s']):.1f} |"
+            f"{', '.join(f'seed {s}: {v:.0f}' for s, v in zip(row['seeds'], final))} | {statistics.median(row['steps_per_s']):.1f} |"
         )
     steps = [s for s, _ in next(iter(result["table"].values()))["curves"][0]]
     lines += ["", "Mean success (%) at each evaluation:", "", "| variant | " + " | ".join(f"{s:,}" for s in steps) + " |",
@@ -137,6 +141,7 @@ def main():
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
+    parser.add_argument("--collect", action="store_true", help="only tabulate the runs that have finished")
     args = parser.parse_args()
     profile = PROFILES[args.profile]
     data_dir = pathlib.Path(args.data_dir) if args.data_dir else default_data_dir()
@@ -144,17 +149,21 @@ def main():
     threads = args.threads or (max(1, (os.cpu_count() or 1) // args.workers) if args.device == "cpu" else 1)
     start = time.time()
     jobs = [(v, s) for s in args.seeds for v in args.variants]
-    with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
-        for future in [pool.submit(run_one, v, s, args, profile, threads, runs_dir) for v, s in jobs]:
-            future.result()
+    if not args.collect:
+        with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
+            for future in [pool.submit(run_one, v, s, args, profile, threads, runs_dir) for v, s in jobs]:
+                future.result()
     import platform
 
+    # a dataset file is named relative to the data directory: no machine's path goes into results
+    label = args.dataset if ":" in args.dataset else f"$TORCHRL_PQL_DATA/ogbench/{pathlib.Path(args.dataset).name}"
+    argv = [label if a == args.dataset else a for a in sys.argv[1:]]
     result = {
         "profile": args.profile,
-        "dataset": args.dataset,
+        "dataset": label,
         "config": {**profile, "seeds": args.seeds, "workers": args.workers, "threads_per_run": threads},
-        "machine": f"{platform.node()}, {os.cpu_count()} cores, device {args.device}",
-        "command": "python benchmarks/scores.py " + " ".join(sys.argv[1:]),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {args.device}",
+        "command": "python benchmarks/scores.py " + " ".join(argv),
         "wall_minutes": (time.time() - start) / 60,
         "table": collect(args.variants, args.seeds, runs_dir),
     }
