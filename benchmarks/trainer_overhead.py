@@ -17,9 +17,7 @@ import sys
 import tempfile
 import time
 
-import numpy as np
 import torch
-from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent.parent / "tests"))

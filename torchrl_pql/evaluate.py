@@ -105,6 +105,7 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
         num_trajectories=episodes,
         max_steps=max_steps,
         metrics_fn=_success,
+        collector_kwargs={"auto_register_policy_transforms": False},  # the policy needs no env transform
         backend="thread",
         busy_policy="skip",
     )

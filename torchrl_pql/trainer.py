@@ -1,51 +1,39 @@
 """PQL through torchrl's ``FQLTrainer``: dataset -> replay buffer -> PQLLoss -> optimizer -> evaluation -> logs.
 
 The loop, checkpoints (``torchrl.checkpoint``), RNG capture (``GlobalRNGState``,
-CUDA included) and signal handling (``stop_on_signal``) are torchrl's. This module
-builds the pieces from a :class:`~torchrl_pql.config.PQLConfig` and adds, as
-hooks, what torchrl 0.15 does not do for an offline run:
-
-- :class:`GuardedOptimizationStepper`: stops before the optimizer step on a NaN/inf
-  loss term or gradient norm, naming it and the step;
-- :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
-  losses) to the logger, the progress bar and ``metrics.json``;
-- :class:`StepEvaluatorHook`: torchrl's ``EvaluatorHook`` counted in gradient
-  steps (torchrl's counts collected frames, which stay 0 while training offline);
-- :class:`BestCheckpointRotation`: ``keep_best`` over the checkpoints that carry
-  an evaluation (torchrl's requires the metric on every checkpoint);
-- :func:`restore_latest`: a corrupt or truncated newest checkpoint is named and
-  the previous one is used (torchrl's rotation picks the newest and fails).
+CUDA included) and signal handling (``stop_on_signal``) are torchrl's; this module
+builds the pieces from a :class:`~torchrl_pql.config.PQLConfig` and adds PQL's
+stepper and hooks (``torchrl_pql.hooks``).
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import pathlib
-import time
 import warnings
 
 import torch
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
+from torchrl.checkpoint import Checkpoint
 from torchrl.objectives import SoftUpdate
-from torchrl.trainers import EvaluatorHook, OptimizationStepper, TrainerHookBase
 from torchrl.trainers.algorithms import FQLTrainer
 
 from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
 from torchrl_pql.data.datasets import OfflineDataset
-from torchrl_pql.evaluate import make_evaluator, scores
+from torchrl_pql.evaluate import make_evaluator
+from torchrl_pql.hooks import (
+    BestCheckpointRotation,
+    GuardedOptimizationStepper,
+    Interrupted,
+    NonFiniteError,
+    StepEvaluatorHook,
+    TrainLog,
+    restore_latest,
+)
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
 NOT_SAVED = ("replay_buffer",)  # the offline dataset is data, not state: never copied into checkpoints
-
-
-class NonFiniteError(RuntimeError):
-    """A loss or gradient became NaN or infinite; the message names the term and step."""
-
-
-class Interrupted(RuntimeError):
-    """SIGINT or SIGTERM arrived; a checkpoint was written."""
 
 
 def flush_denormals() -> float:
@@ -96,187 +84,6 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
     if cfg.logger.backend == "tensorboard":
         return get_logger("tensorboard", logger_name=str(run_dir), experiment_name=run_dir.name)
     return get_logger("csv", logger_name=str(run_dir), experiment_name="logs")
-
-
-# ----------------------------------------------------------------------------- hooks
-
-
-class GuardedOptimizationStepper(OptimizationStepper):
-    """One update as torchrl's ``DefaultOptimizationStepper`` does it (backward of the sum of
-    the ``loss_*`` terms, optimizer step, zero_grad), with no clipping, that stops *before*
-    the optimizer step when a loss term or the gradient norm is NaN or infinite, naming
-    it and the step: no such value reaches the parameters or a checkpoint.
-
-    The gradient norm is torch's fused ``get_total_norm`` (torchrl's default sums
-    per-parameter squares in Python, about 5% of a step at ``[256, 256]``;
-    ``benchmarks/trainer_overhead.py`` measures the trainer against a bare loop).
-    """
-
-    def _fail(self, trainer, message: str):
-        trainer.request_stop("non-finite value")  # no final evaluation on the way out
-        raise NonFiniteError(f"step {trainer.completed_steps}: {message} (not finite)")
-
-    def step(self, trainer, sub_batch):
-        losses = trainer.compute_loss(sub_batch)
-        keys = [key for key in losses.keys() if key.startswith("loss")]
-        total = sum(losses.get(key) for key in keys)
-        if not torch.isfinite(total):
-            key = next(k for k in keys if not torch.isfinite(losses.get(k)).all())
-            self._fail(trainer, f"loss {key!r} is {losses.get(key).detach().flatten()[:4].tolist()}")
-        total.backward()
-        params = [p for group in trainer.optimizer.param_groups for p in group["params"] if p.grad is not None]
-        norm = torch.nn.utils.get_total_norm([p.grad for p in params])
-        if not torch.isfinite(norm):
-            self._fail(trainer, f"'gradient norm' is {norm.flatten().tolist()}")
-        trainer.optimizer.step()
-        trainer.optimizer.zero_grad(set_to_none=True)
-        losses.set("grad_norm", norm)
-        return losses.detach()
-
-
-class TrainLog(TrainerHookBase):
-    """Every ``interval`` steps: a row of steps/s, gradient norm and the loss
-    outputs' means, to the logger (``train/<key>``) and the run's history; the
-    progress bar every step. The history is checkpointed with the run."""
-
-    def __init__(self, trainer: FQLTrainer, *, interval: int, total: int, progress: bool, logger=None) -> None:
-        self.trainer, self.interval, self.total, self.progress, self.logger = trainer, interval, total, progress, logger
-        self.history: dict[str, list] = {"train": [], "eval": []}
-        self.bar = None
-        self._window = None
-
-    def setup(self) -> None:
-        from tqdm.auto import tqdm
-
-        step = self.trainer.completed_steps
-        self.bar = tqdm(total=self.total, initial=step, disable=not self.progress, unit="step", dynamic_ncols=True)
-        self._window = (time.perf_counter(), step)
-
-    def __call__(self, step: int, losses) -> None:
-        self.bar.update()
-        if step % self.interval and step != self.total:
-            return
-        start, first = self._window
-        row = {"step": step, "steps_per_s": (step - first) / (time.perf_counter() - start)}
-        row.update({key: value.float().mean().item() for key, value in losses.items()})
-        self.history["train"].append(row)
-        if self.logger is not None:
-            for key, value in row.items():
-                if key != "step":
-                    self.logger.log_scalar(f"train/{key}", value, step=step)
-        self.bar.set_postfix({"it/s": f"{row['steps_per_s']:.1f}", **{k[5:]: f"{row[k]:.3g}" for k in row if k.startswith("loss_")}})
-        self._window = (time.perf_counter(), step)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-    def state_dict(self):
-        return {"history": json.dumps(self.history)}
-
-    def load_state_dict(self, state_dict):
-        self.history.clear()  # in place: the evaluation hook writes to the same history
-        self.history.update(json.loads(state_dict["history"]))
-
-    def register(self, trainer, name: str = "train_log") -> None:
-        trainer.register_module(name, self)
-        trainer.register_op("setup", self.setup)
-        trainer.register_op("post_optim_complete_log", self)
-        trainer.register_op("shutdown", self.close)
-
-
-class StepEvaluatorHook(EvaluatorHook):
-    """torchrl's ``EvaluatorHook``, scheduled by gradient steps instead of collected frames.
-
-    torchrl's hook runs at ``post_steps`` and counts ``collected_frames``; an
-    offline run has neither (``tests/test_trainer.py`` shows it never
-    evaluates), so this one runs after each update (``post_optim``, after the
-    target update). It evaluates every ``every_frames`` steps and at the last
-    step, before that step's checkpoint is written. ``synchronous`` evaluations
-    pause training; otherwise torchrl's Evaluator runs them in its thread and
-    results are logged when they arrive. A run stopped by a signal or an error
-    is not evaluated at its stop step.
-    """
-
-    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print):
-        super().__init__(evaluator, every_frames=every_steps)
-        self.last_step, self.synchronous, self.dataset, self.history, self.log = last_step, synchronous, dataset, history, log
-
-    def _log_result(self, result) -> None:
-        super()._log_result(result)
-        step = int(result["eval/step"])
-        row = {"step": step, **scores(result, self.dataset)}
-        self.history["eval"].append(row)
-        self.log(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k != "step"))
-
-    def _schedule(self) -> None:
-        self._poll()
-        step = self._trainer.completed_steps
-        due = step >= self._next_due_frame or (step == self.last_step and self._last_triggered_frame != step)
-        if not due or self.evaluator.pending:
-            return
-        if self.synchronous:
-            self._last_triggered_frame = step
-            self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
-        else:
-            self._trigger(step)
-
-    def _setup(self) -> None:
-        pass  # nothing to evaluate before the first step
-
-    def _shutdown(self) -> None:
-        try:
-            if not self._trainer._stop_training:
-                self._drain()  # asynchronous results still on their way
-                step = self._trainer.completed_steps
-                if self._last_triggered_frame != step:  # the last step's evaluation was skipped while one ran
-                    self._last_triggered_frame = step
-                    self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
-        finally:
-            self.evaluator.shutdown()
-
-    def latest_score(self, step: int) -> float | None:
-        """The score of the evaluation of step ``step``'s weights, if it has finished."""
-        rows = [r for r in self.history["eval"] if r["step"] == step]
-        if not rows:
-            return None
-        return next(rows[-1][k] for k in ("success", "normalized_score", "return") if k in rows[-1])
-
-    def register(self, trainer, name: str = "evaluator_hook") -> None:
-        self._trainer = trainer
-        trainer.register_module(name, self)
-        trainer.register_op("post_optim", self._schedule)
-        trainer.register_op("shutdown", self._shutdown)
-
-
-class BestCheckpointRotation(CheckpointRotation):
-    """torchrl's rotation whose ``keep_best`` ignores checkpoints without the metric.
-
-    torchrl's requires the metric in every checkpoint's metadata; a checkpoint
-    written before an evaluation (or between evaluations) has none.
-    """
-
-    def _validate_metric(self, metadata) -> None:
-        if self.keep_best is not None and self.keep_best[0] in metadata:
-            super()._validate_metric(metadata)
-
-
-def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=print) -> pathlib.Path | None:
-    """Restores the newest readable checkpoint of ``rotation`` into ``checkpoint``'s
-    components (the RNG state last); a corrupt or truncated one is named and skipped.
-    Returns the checkpoint used, or None when there is none."""
-    for path in reversed(rotation.checkpoints()):
-        try:
-            saved = set(Checkpoint.manifest(path)["components"])
-            names = {n for n in checkpoint.components if n in saved and n != "rng"}
-            checkpoint.load(path, components=names)
-            if "rng" in saved and "rng" in checkpoint:
-                checkpoint.load(path, components=["rng"])
-            return path
-        except Exception as err:  # a damaged payload raises many types (OSError, RuntimeError, ValueError, ...)
-            reason = (str(err).splitlines() or [""])[0][:200]
-            log(f"warning: checkpoint {path} is corrupt or truncated ({type(err).__name__}: {reason}); trying the previous one")
-    return None
 
 
 # ----------------------------------------------------------------------------- the trainer

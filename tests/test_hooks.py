@@ -1,0 +1,97 @@
+"""PQL's stepper and hooks against what torchrl 0.15 does alone (torchrl_pql/hooks.py)."""
+import pytest
+from torchrl.checkpoint import Checkpoint
+
+from conftest import synthetic_dataset
+from test_trainer import checkpoint_files, config
+from torchrl_pql.hooks import BestCheckpointRotation, StepEvaluatorHook
+from torchrl_pql.trainer import CHECKPOINTS, build_loss, make_trainer, train
+
+
+class CountingEvaluator:
+    """Stands in for torchrl's Evaluator: records the steps it is asked to evaluate."""
+
+    def __init__(self):
+        self.steps, self.pending = [], False
+
+    def evaluate(self, weights=None, step=None):
+        self.steps.append(step)
+        return {"eval/reward": 0.0, "eval/episode_length": 1.0, "eval/step": step}
+
+    def trigger_eval(self, weights=None, step=None):
+        self.steps.append(step)
+        return True
+
+    def poll(self):
+        return None
+
+    def shutdown(self):
+        pass
+
+
+def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_runs(tmp_path):
+    from torchrl.trainers import EvaluatorHook
+
+    data = synthetic_dataset()
+    trainer = make_trainer(config(tmp_path / "torchrl", steps=6), data)
+    torchrl_alone = CountingEvaluator()
+    EvaluatorHook(torchrl_alone, every_frames=2).register(trainer)
+    trainer.train()
+    assert torchrl_alone.steps == [0]  # only its end-of-run call, at collected_frames == 0
+
+    trainer = make_trainer(config(tmp_path / "ours", steps=7), data)
+    ours = CountingEvaluator()
+    StepEvaluatorHook(ours, every_steps=2, last_step=7, synchronous=True, dataset=data,
+                      history=trainer.train_log.history, log=lambda m: None).register(trainer)
+    trainer.train()
+    assert ours.steps == [2, 4, 6, 7]
+    assert [r["step"] for r in trainer.train_log.history["eval"]] == [2, 4, 6, 7]
+
+
+def test_keep_best_keeps_the_best_evaluated_checkpoint(tmp_path):
+    from torchrl.checkpoint import CheckpointRotation
+
+    checkpoint = Checkpoint(run_state={"x": 1})
+    with pytest.raises(KeyError, match="eval_score"):  # torchrl alone: every checkpoint needs the metric
+        CheckpointRotation(tmp_path / "torchrl", keep_last=2, keep_best=("eval_score", "max")).save(checkpoint, step=1, metadata={})
+    rotation = BestCheckpointRotation(tmp_path / "ours", keep_last=2, keep_best=("eval_score", "max"))
+    for step, score in [(1, None), (2, 50.0), (3, None), (4, 10.0), (5, None)]:
+        rotation.save(checkpoint, step=step, metadata={} if score is None else {"eval_score": score})
+    assert [p.name[-1] for p in rotation.checkpoints()] == ["2", "4", "5"]
+    assert rotation.best().name.endswith("2")
+
+
+def test_torchrls_rotation_alone_fails_on_a_truncated_newest_checkpoint(tmp_path):
+    from torchrl.checkpoint import CheckpointError
+
+    data = synthetic_dataset()
+    train(config(tmp_path, steps=20), data)
+    newest = checkpoint_files(tmp_path)[0]
+    damaged = max((p for p in newest.rglob("*") if p.is_file() and "loss_module" in str(p)), key=lambda p: p.stat().st_size)
+    damaged.write_bytes(damaged.read_bytes()[:1000])
+
+    rotation = BestCheckpointRotation(tmp_path / CHECKPOINTS, keep_last=2)
+    assert rotation.latest() == newest  # torchrl still picks the damaged one ...
+    with pytest.raises(CheckpointError):  # ... and fails on it, where restore_latest falls back
+        rotation.load_latest(Checkpoint(loss_module=build_loss(config(tmp_path), data)))
+
+
+def test_torchrls_default_step_writes_nan_into_the_parameters_where_the_stepper_stops(tmp_path):
+    import math
+
+    import torch
+
+    from torchrl_pql.hooks import NonFiniteError
+
+    poisoned = synthetic_dataset(reward=math.nan)
+    trainer = make_trainer(config(tmp_path / "ours", steps=2), poisoned)
+    before = {k: v.clone() for k, v in trainer.loss_module.state_dict().items()}
+    with pytest.raises(NonFiniteError, match="step 1: loss 'loss_qvalue'"):
+        trainer.train()
+    assert all(torch.equal(before[k], v) for k, v in trainer.loss_module.state_dict().items())
+
+    trainer = make_trainer(config(tmp_path / "torchrl", steps=2), poisoned)
+    trainer.optimization_stepper = None  # torchrl alone: its default optimizer hook
+    trainer.train()
+    params = trainer.loss_module.qvalue_network_params.flatten_keys().values()
+    assert any(not torch.isfinite(p).all() for p in params)
