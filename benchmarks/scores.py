@@ -19,6 +19,7 @@ import concurrent.futures
 import json
 import os
 import pathlib
+import re
 import statistics
 import subprocess
 import sys
@@ -39,14 +40,37 @@ PROFILES = {
     # steps): about 5 min a run on 2 cores, one run at a time.
     "embedded": {"hidden_sizes": [128, 128], "steps": 30_000, "eval_interval": 5_000, "eval_episodes": 25,
                  "activation": "gelu", "compile": True},
+    # The CPU study where FQL learns: official-size data, [256, 256], 40k compiled steps, 25 episodes
+    # at intermediate evaluations and 50 at the end (`torchrl-pql eval`); about 11 min a run on 2 cores.
+    "study": {"hidden_sizes": [256, 256], "steps": 40_000, "eval_interval": 10_000, "eval_episodes": 25,
+              "final_episodes": 50, "activation": "gelu", "compile": True},
+    # seconds: checks the pipeline end to end
+    "smoke": {"hidden_sizes": [16], "steps": 20, "eval_interval": 10, "eval_episodes": 1, "final_episodes": 1,
+              "activation": "gelu"},
 }
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
 
-def run_one(variant, seed, args, profile, threads, runs_dir):
-    run_dir = runs_dir / f"{variant}-seed{seed}"
-    if (run_dir / "metrics.json").exists():
-        return run_dir
+def parse_variant(spec: str) -> tuple[str, list[str]]:
+    """``"pql"`` or ``"pql+loss.jacobian_regularizer.weight=0.003"``: a variant and config overrides."""
+    variant, *overrides = spec.split("+")
+    return variant, overrides
+
+
+def run_name(spec: str, seed: int) -> str:
+    return re.sub(r"[^A-Za-z0-9.=_-]+", "_", spec).replace("+", "_") + f"-seed{seed}"
+
+
+def run_one(spec, seed, args, profile, threads, runs_dir, results_dir):
+    """Trains one run (resuming it if it was interrupted), evaluates it once more with
+    ``final_episodes``, and writes its compact result to ``results_dir`` (committed, so a
+    finished run is read, not rerun, in any later session)."""
+    name = run_name(spec, seed)
+    result_file = results_dir / f"{name}.json"
+    if result_file.exists():
+        return result_file
+    run_dir = runs_dir / name
+    variant, overrides = parse_variant(spec)
     cmd = [
         sys.executable, "-m", "torchrl_pql.cli", "train", args.dataset, "--variant", variant, "--seed", str(seed),
         "--steps", str(profile["steps"]), "--eval-interval", str(profile["eval_interval"]),
@@ -54,29 +78,55 @@ def run_one(variant, seed, args, profile, threads, runs_dir):
         "--activation", profile["activation"], *(["--compile"] if profile.get("compile") else []),
         "--checkpoint-interval", str(profile["eval_interval"]), "--log-interval", "500",
         "--run-dir", str(run_dir), "--threads", str(threads), "--device", args.device, "--no-progress", "--resume",
-        *(["--data-dir", args.data_dir] if args.data_dir else []),
+        *(["--data-dir", args.data_dir] if args.data_dir else []), *overrides,
     ]
     run_dir.mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "stdout.log", "a") as log:
-        start = time.time()
-        code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    print(f"{variant} seed {seed}: exit {code} after {time.time() - start:.0f} s ({run_dir})", flush=True)
-    if code != 0:
-        raise RuntimeError(f"{variant} seed {seed} failed with exit {code}; see {run_dir / 'stdout.log'}")
-    return run_dir
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    start = time.time()
+    if not (run_dir / "metrics.json").exists():
+        with open(run_dir / "stdout.log", "a") as log:
+            code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        if code != 0:
+            raise RuntimeError(f"{spec} seed {seed} failed with exit {code}; see {run_dir / 'stdout.log'}")
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    final = None
+    if profile.get("final_episodes"):
+        out = subprocess.run(
+            [sys.executable, "-m", "torchrl_pql.cli", "eval", str(run_dir), "--episodes", str(profile["final_episodes"]),
+             *(["--data-dir", args.data_dir] if args.data_dir else [])],
+            capture_output=True, text=True, env=env, check=True,
+        ).stdout
+        final = json.loads(out[out.index("{"):])
+        final.pop("run", None)
+    summary = {
+        "variant": variant, "overrides": overrides, "seed": seed, "profile": profile,
+        "dataset": dataset_label(args.dataset), "eval": metrics["eval"], "final": final,
+        "steps_per_s_median": statistics.median(r["steps_per_s"] for r in metrics["train"]),
+        "wall_s_this_invocation": round(time.time() - start),
+    }
+    results_dir.mkdir(parents=True, exist_ok=True)
+    result_file.write_text(json.dumps(summary, indent=2))
+    print(f"{spec} seed {seed}: done after {time.time() - start:.0f} s ({result_file.name})", flush=True)
+    return result_file
 
 
-def collect(variants, seeds, runs_dir):
-    """Finished runs only (a run without metrics.json is left out and its seed not listed)."""
+def dataset_label(dataset: str) -> str:
+    """A dataset file is named relative to the data directory: no machine's path goes into results."""
+    return dataset if ":" in dataset else f"$TORCHRL_PQL_DATA/ogbench/{pathlib.Path(dataset).name}"
+
+
+def collect(specs, seeds, results_dir):
+    """Finished runs only (their committed results); a seed without one is left out."""
     table = {}
-    for variant in variants:
-        done = [s for s in seeds if (runs_dir / f"{variant}-seed{s}" / "metrics.json").exists()]
-        if not done:
+    for spec in specs:
+        files = [(s, results_dir / f"{run_name(spec, s)}.json") for s in seeds]
+        runs = [(s, json.loads(f.read_text())) for s, f in files if f.exists()]
+        if not runs:
             continue
-        runs = [json.loads((runs_dir / f"{variant}-seed{s}" / "metrics.json").read_text()) for s in done]
-        curves = [[(row["step"], row["success"]) for row in run["eval"]] for run in runs]
-        speeds = [statistics.median(r["steps_per_s"] for r in run["train"]) for run in runs]
-        table[variant] = {"seeds": done, "curves": curves, "final": [c[-1][1] for c in curves], "steps_per_s": speeds}
+        curves = [[(row["step"], row["success"]) for row in run["eval"]] for _, run in runs]
+        final = [run["final"]["success"] if run.get("final") else run["eval"][-1]["success"] for _, run in runs]
+        table[spec] = {"seeds": [s for s, _ in runs], "curves": curves, "final": final,
+                       "steps_per_s": [run["steps_per_s_median"] for _, run in runs]}
     return table
 
 
@@ -146,17 +196,17 @@ def main():
     profile = PROFILES[args.profile]
     data_dir = pathlib.Path(args.data_dir) if args.data_dir else default_data_dir()
     runs_dir = data_dir / "runs" / f"scores-{args.profile}"
+    results_dir = pathlib.Path(args.out) / "runs" / f"{args.profile}-{re.sub(r'[^A-Za-z0-9.-]+', '-', pathlib.Path(dataset_label(args.dataset)).name)}"
     threads = args.threads or (max(1, (os.cpu_count() or 1) // args.workers) if args.device == "cpu" else 1)
     start = time.time()
     jobs = [(v, s) for s in args.seeds for v in args.variants]
     if not args.collect:
         with concurrent.futures.ThreadPoolExecutor(args.workers) as pool:
-            for future in [pool.submit(run_one, v, s, args, profile, threads, runs_dir) for v, s in jobs]:
+            for future in [pool.submit(run_one, v, s, args, profile, threads, runs_dir, results_dir) for v, s in jobs]:
                 future.result()
     import platform
 
-    # a dataset file is named relative to the data directory: no machine's path goes into results
-    label = args.dataset if ":" in args.dataset else f"$TORCHRL_PQL_DATA/ogbench/{pathlib.Path(args.dataset).name}"
+    label = dataset_label(args.dataset)
     argv = [label if a == args.dataset else a for a in sys.argv[1:]]
     result = {
         "profile": args.profile,
@@ -165,7 +215,7 @@ def main():
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, device {args.device}",
         "command": "python benchmarks/scores.py " + " ".join(argv),
         "wall_minutes": (time.time() - start) / 60,
-        "table": collect(args.variants, args.seeds, runs_dir),
+        "table": collect(args.variants, args.seeds, results_dir),
     }
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
