@@ -1,7 +1,7 @@
 """One FQL update step in pure JAX, jitted end to end, for timing beside torchrl's FQLLoss.
 
 It stands in for the reference JAX FQL (Park, Li & Levine 2025, github seohongpark/fql),
-written from its published losses (FACTS.md section 2) without flax or optax:
+written from its published losses (its paper and repository) without flax or optax:
 
 - velocity field u(s, x_t, t) (t a raw scalar), one-step actor mu(s, z) and two critics
   Q(s, a) (vmapped over stacked parameters, LayerNorm eps 1e-6 after each hidden
@@ -16,7 +16,7 @@ written from its published losses (FACTS.md section 2) without flax or optax:
   Polyak update (tau 0.005); noise from jax.random; state buffers donated;
 - FQL's logged metrics (q mean/max/min and the "mse" of a fresh one-step sample, i.e. one
   more actor forward) are computed inside the update as FQL does; ``--no-metrics`` drops
-  them. With them, XLA's count matches FACTS.md section 5 (1.16 / 12.5 GFLOP).
+  them. With them, XLA's count matches the reference's (1.16 / 12.5 GFLOP).
 
     python benchmarks/jax_fql.py --hidden 256 256 --obs 28 --act 5 --batch 256 --steps 20 --rounds 5
     python benchmarks/jax_fql.py --hidden 512 512 512 512 --obs 17 --act 6 --flops-only

@@ -64,7 +64,7 @@ def run_name(spec: str, seed: int) -> str:
 def run_one(spec, seed, args, profile, threads, runs_dir, results_dir):
     """Trains one run (resuming it if it was interrupted), evaluates it once more with
     ``final_episodes``, and writes its compact result to ``results_dir`` (committed, so a
-    finished run is read, not rerun, in any later session)."""
+    finished run is read, not rerun, by any later invocation)."""
     name = run_name(spec, seed)
     result_file = results_dir / f"{name}.json"
     if result_file.exists():
