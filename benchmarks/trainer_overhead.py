@@ -21,7 +21,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent.parent / "tests"))
-from conftest import synthetic_dataset  # noqa: E402
+from helpers import synthetic_dataset  # noqa: E402
 
 from torchrl_pql.config import PQLConfig, apply  # noqa: E402
 from torchrl_pql.trainer import build_loss, build_optimizer, flush_denormals, make_trainer  # noqa: E402

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from conftest import create_minari_dataset
+from helpers import create_minari_dataset
 from torchrl_pql.cli import main
 
 TINY = ["--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress"]
@@ -129,3 +129,16 @@ def test_dotted_overrides_and_async_evaluation(data_dir, tmp_path, capsys):
     assert {r["step"] for r in metrics["eval"]} <= {2, 4} and metrics["eval"], metrics["eval"]
     assert main(["train", str(npz), "loss.jacobian_regularizer.wieght=1", "--data-dir", str(data_dir)]) == 2
     assert "loss.jacobian_regularizer.wieght" in capsys.readouterr().err
+
+
+def test_evaluation_does_not_perturb_training(data_dir, tmp_path):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    histories = {}
+    for episodes in ("0", "1"):
+        run = tmp_path / f"eval{episodes}"
+        assert main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "6",
+                     "--eval-interval", "2", "--eval-episodes", episodes, "--log-interval", "1"]) == 0
+        histories[episodes] = json.loads((run / "metrics.json").read_text())
+    assert len(histories["1"]["eval"]) == 3 and not histories["0"]["eval"]
+    keys = ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "grad_norm")
+    assert [[r[k] for k in keys] for r in histories["0"]["train"]] == [[r[k] for k in keys] for r in histories["1"]["train"]]

@@ -90,7 +90,7 @@ def test_presets_name_real_config_fields():
 def test_hydra_composes_the_whole_run():
     from hydra import compose, initialize
 
-    import torchrl_pql.config  # noqa: F401  registers "pql"
+    import torchrl_pql.config  # noqa: F401  (registers "pql")
 
     with initialize(version_base=None, config_path=None):
         cfg = compose(config_name="pql", overrides=["loss.jacobian_regularizer.weight=0.02", "trainer.steps=10"])

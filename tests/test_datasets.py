@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import create_minari_dataset
+from helpers import create_minari_dataset
 from torchrl_pql.data.datasets import (
     DatasetError,
     denormalize_actions,

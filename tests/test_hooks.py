@@ -2,7 +2,7 @@
 import pytest
 from torchrl.checkpoint import Checkpoint
 
-from conftest import synthetic_dataset
+from helpers import synthetic_dataset
 from test_trainer import checkpoint_files, config
 from torchrl_pql.hooks import BestCheckpointRotation, StepEvaluatorHook
 from torchrl_pql.trainer import CHECKPOINTS, build_loss, make_trainer, train

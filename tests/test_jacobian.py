@@ -187,3 +187,50 @@ def test_fn_jvp_method_is_used_and_none_falls_back():
     reg = JacobianRegularizer(estimator="exact")
     torch.testing.assert_close(reg.penalty_per_sample(Field(), x), reg.penalty_per_sample(fn, x))
     assert calls == [(4, 8, 4)]
+
+
+def test_mlp_jvp_accepts_torchrls_mlp_and_sequential_subclasses_but_not_other_forwards():
+    from torchrl.modules import MLP
+
+    from torchrl_pql.jacobian import mlp_jvp, supports_mlp_jvp
+
+    class Plain(nn.Sequential):
+        pass
+
+    class Rewired(nn.Sequential):
+        def forward(self, x):
+            return super().forward(2 * x)
+
+    torch.manual_seed(0)
+    torchrl_mlp = MLP(in_features=6, out_features=3, num_cells=[8, 8], activation_class=nn.GELU)
+    assert supports_mlp_jvp(torchrl_mlp) and supports_mlp_jvp(Plain(nn.Linear(6, 3)))
+    assert not supports_mlp_jvp(Rewired(nn.Linear(6, 3)))
+    assert not supports_mlp_jvp(MLP(in_features=6, out_features=(3, 1), num_cells=[8], activation_class=nn.GELU))
+    assert not supports_mlp_jvp(MLP(in_features=6, out_features=3, num_cells=[8]))  # Tanh, torchrl's default
+    x, tangents = torch.randn(5, 6), torch.zeros(2, 5, 3)
+    tangents[..., 0] = 1
+    value, jz = mlp_jvp(torchrl_mlp, x, tangents, slice(1, 4))
+    full = torch.zeros(2, 5, 6)
+    full[..., 1:4] = tangents
+    expected = torch.func.jvp(torchrl_mlp, (x,), (full[0],))
+    torch.testing.assert_close(value, expected[0])
+    torch.testing.assert_close(jz[0], expected[1])
+
+
+def test_pql_says_when_the_penalty_takes_the_slow_path(batch):
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import MLP, FlowMatchingPolicy, OneStepPolicy
+
+    from torchrl_pql import PQLLoss
+
+    obs, act = batch["observation"].shape[-1], batch["action"].shape[-1]
+    flow = FlowMatchingPolicy(nn.Sequential(nn.Linear(obs + act + 1, 16), nn.LayerNorm(16), nn.Linear(16, act)), act, 10,
+                              in_keys=["observation"], out_keys=["action"])
+    actor = OneStepPolicy(nn.Linear(obs + act, act), act, in_keys=["observation"], out_keys=["action"])
+    critics = [TensorDictModule(MLP(in_features=obs + act, out_features=1, num_cells=[16]), in_keys=["observation", "action"],
+                                out_keys=["state_action_value"])
+               for _ in range(2)]
+    loss = PQLLoss(flow, actor, critics)
+    loss.make_value_estimator(gamma=0.99)
+    with pytest.warns(RuntimeWarning, match="not a hook-free Linear/GELU MLP.*torch.func.jvp"):
+        loss(batch)

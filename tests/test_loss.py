@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from conftest import ACT, BATCH as BATCH_ROWS, OBS, make_batch
+from helpers import ACT, BATCH as BATCH_ROWS, OBS, make_batch
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, VARIANTS, make_pql_networks
 
 
@@ -300,7 +300,7 @@ def test_jacobian_batch_fraction_is_unbiased(networks):
     with torch.no_grad():
         for _ in range(1500):
             for f, loss in losses.items():
-                draws[f].append(loss.flow_loss(td[torch.randperm(16)])[1])
+                draws[f].append(loss.pde_loss(td[torch.randperm(16)])[0])
     full, part = (torch.stack(draws[f]) for f in (1.0, 0.25))
     se = (full.var() / len(full) + part.var() / len(part)).sqrt()
     assert ((part.mean() - full.mean()) / se).abs() < 4
@@ -368,3 +368,67 @@ def test_fast_jvp_declines_what_it_cannot_reproduce(batch):
         torch.manual_seed(1)
         out = loss(batch.clone())
         assert torch.isfinite(out["loss_pde"])
+
+
+def test_every_public_fqlloss_method_keeps_its_contract(networks, batch):
+    loss = make_loss(networks)
+    reference = FQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
+    reference.make_value_estimator(gamma=0.99)
+    for method in ("flow_loss", "actor_loss", "qvalue_loss"):
+        ours, theirs = getattr(loss, method)(batch.clone()), getattr(reference, method)(batch.clone())
+        assert type(ours) is type(theirs), method
+        if isinstance(ours, tuple):
+            assert len(ours) == len(theirs) and isinstance(ours[0], torch.Tensor) and isinstance(ours[1], dict), method
+            assert set(theirs[1]) <= set(ours[1]), method
+    assert isinstance(loss(batch.clone()), TensorDict) and set(reference(batch.clone()).keys()) < set(loss(batch.clone()).keys())
+    assert loss.make_value_estimator(gamma=0.9) is loss
+    loss_pde, metadata = loss.pde_loss(batch.clone())
+    assert loss_pde.shape == () and set(metadata) == {"jacobian_norm_sq"}
+    with pytest.raises(RuntimeError, match="no jacobian_regularizer"):
+        make_loss(networks, jacobian_regularizer=None).pde_loss(batch)
+
+
+def _velocity(loss, observation, action, time):
+    with loss.flow_policy_params.to_module(loss.flow_policy):
+        return loss.flow_policy.module.velocity(observation, action, time)
+
+
+def test_flow_loss_is_equation_11_rebuilt_by_hand(networks, batch):
+    # E_{t ~ Beta(3, 3)} [w_t mean_d (u(s, a_t, t) - (a - x0))^2], a_t = (1 - t) x0 + t a,
+    # w_t = t / (1 - t) pdf_Beta(3,3)(t) = 30 t^3 (1 - t): the same draws, in the loss's order.
+    loss = make_loss(networks)
+    torch.manual_seed(3)
+    got = loss.flow_loss(batch)
+    torch.manual_seed(3)
+    action, observation = batch["action"], batch["observation"]
+    noise = torch.randn_like(action)
+    time, _ = loss.time_sampler.sample(action[..., :1].shape)
+    a_t = (1 - time) * noise + time * action
+    weight = 30 * time.squeeze(-1) ** 3 * (1 - time.squeeze(-1))
+    expected = (weight * (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean(-1)).mean()
+    torch.testing.assert_close(got, expected)
+    assert not torch.allclose(got, (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean())
+    beta = torch.distributions.Beta(3.0, 3.0)
+    assert beta.log_prob(time).exp().mul(time / (1 - time)).squeeze(-1).allclose(weight, rtol=1e-4)
+
+
+@pytest.mark.parametrize("time_mode", ["shared", "uniform"])
+def test_penalty_is_taken_at_the_interpolant(networks, batch, time_mode):
+    # With the exact estimator, jacobian_norm_sq is ||du/da_t||_F^2 at a_t = (1 - t) x0 + t a:
+    # the flow loss's own t ~ Beta and x0 (shared), or the penalty's own t ~ U(0, 1) and x0 (uniform).
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time=time_mode))
+    torch.manual_seed(5)
+    out = loss(batch.clone()) if time_mode == "shared" else loss.pde_loss(batch.clone())[1]
+    torch.manual_seed(5)
+    action, observation = batch["action"], batch["observation"]
+    noise = torch.randn_like(action)
+    if time_mode == "shared":
+        time, _ = loss.time_sampler.sample(action[..., :1].shape)
+    else:
+        time = torch.rand_like(action[..., :1])
+    a_t = (1 - time) * noise + time * action
+    norms = []
+    for i in range(action.shape[0]):
+        jac = torch.autograd.functional.jacobian(lambda a: _velocity(loss, observation[i], a, time[i]), a_t[i])
+        norms.append(jac.square().sum())
+    torch.testing.assert_close(out["jacobian_norm_sq"], torch.stack(norms).mean(), rtol=1e-4, atol=1e-6)

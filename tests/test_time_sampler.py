@@ -87,3 +87,13 @@ def test_tensordict_interface():
 def test_invalid_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
         BetaTimeSampler(**kwargs)
+
+
+def test_the_tensordict_module_writes_the_losses_time_key(networks):
+    from tensordict import TensorDict
+
+    from torchrl_pql import PQLLoss
+
+    loss = PQLLoss(*networks)
+    out = BetaTimeSampler()(TensorDict({"action": torch.zeros(4, 3)}, [4]))
+    assert loss.time_key in out.keys(True) and ("fql", "time_weight") in out.keys(True)

@@ -6,7 +6,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms import FQLTrainer
 
-from conftest import ACT, OBS, make_batch
+from helpers import ACT, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
 from torchrl_pql.config import PQLLossConfig, make_pql_loss
 

@@ -10,7 +10,7 @@ import time
 import pytest
 import torch
 
-from conftest import synthetic_dataset
+from helpers import synthetic_dataset
 from torchrl.checkpoint import Checkpoint
 
 from torchrl_pql.config import PQLConfig, apply, leaves
@@ -39,7 +39,7 @@ def load_latest_checkpoint(run_dir, log=print):
     """The newest readable checkpoint's step and loss state, through the trainer's restore."""
     import json
 
-    from conftest import synthetic_dataset
+    from helpers import synthetic_dataset
     from torchrl_pql.config import from_dict
     from torchrl_pql.trainer import build_loss
 
@@ -140,7 +140,7 @@ def test_invalid_config_fails_before_training(tmp_path):
 def test_signals_write_a_checkpoint(tmp_path, sig):
     script = (
         "import sys; sys.path.insert(0, %r)\n"
-        "from conftest import synthetic_dataset\n"
+        "from helpers import synthetic_dataset\n"
         "from test_trainer import config\n"
         "from torchrl_pql.trainer import train, Interrupted\n"
         "cfg = config(%r, hidden_sizes=[16], steps=10**7, log_interval=10**6, checkpoint_interval=10**6)\n"
@@ -235,3 +235,16 @@ def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
     assert calls == [1]
     train(config(tmp_path / "off", steps=2, flush_denormal=False), synthetic_dataset())
     assert calls == [1]
+
+
+@pytest.mark.skipif(not torch.set_flush_denormal(False), reason="this CPU cannot flush denormals")
+def test_training_restores_the_callers_denormal_setting(tmp_path):
+    from torchrl_pql.trainer import denormals_flushed
+
+    torch.set_flush_denormal(False)
+    train(config(tmp_path, steps=2), synthetic_dataset())
+    assert not denormals_flushed()
+    torch.set_flush_denormal(True)
+    train(config(tmp_path / "on", steps=2), synthetic_dataset())
+    assert denormals_flushed()
+    torch.set_flush_denormal(False)

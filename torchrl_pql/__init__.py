@@ -1,7 +1,7 @@
 """torchrl_pql: PDE-regularized Q-learning (PQL) for TorchRL."""
 from torchrl_pql.jacobian import JacobianRegularizer
 from torchrl_pql.loss import PQLLoss, VARIANTS
-from torchrl_pql.networks import make_pql_networks, mlp
+from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.time_sampler import BetaTimeSampler
 from torchrl_pql.data.datasets import OGBenchExperienceReplay, register as _register_datasets
 
@@ -16,5 +16,4 @@ __all__ = [
     "PQLLoss",
     "VARIANTS",
     "make_pql_networks",
-    "mlp",
 ]

@@ -223,11 +223,19 @@ def has_hooks(module: nn.Module) -> bool:
 
 
 def supports_mlp_jvp(network: nn.Module) -> bool:
-    """Whether :func:`mlp_jvp` computes exactly what calling ``network`` does: a plain
-    ``nn.Sequential`` (not a subclass) of plain ``nn.Linear`` and ``nn.GELU`` layers that starts
-    with a Linear, with no hooks (:func:`has_hooks`; parametrized layers are subclasses)."""
+    """Whether :func:`mlp_jvp` computes exactly what calling ``network`` does: an
+    ``nn.Sequential`` whose forward is Sequential's (torchrl's ``MLP`` included, which
+    only adds concatenation of several inputs and an optional reshape) of plain
+    ``nn.Linear`` and ``nn.GELU`` layers that starts with a Linear, with no hooks
+    (:func:`has_hooks`; parametrized layers are subclasses, so they are declined)."""
+    from torchrl.modules import MLP
+
+    sequential_forward = type(network).forward is nn.Sequential.forward or (
+        isinstance(network, MLP) and type(network).forward is MLP.forward and not network._reshape_out
+    )
     return (
-        type(network) is nn.Sequential
+        isinstance(network, nn.Sequential)
+        and sequential_forward
         and len(network) > 0
         and type(network[0]) is nn.Linear
         and all(type(layer) in (nn.Linear, nn.GELU) and not has_hooks(layer) for layer in network)

@@ -1,6 +1,8 @@
 """PQLLoss: FQL with a Beta-weighted, Jacobian-regularized flow loss."""
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase, TensorDictSequential
@@ -114,6 +116,7 @@ class PQLLoss(FQLLoss):
         )
         self.time_sampler = time_sampler
         self.jacobian_regularizer = jacobian_regularizer
+        self._flow_outputs: dict = {}  # flow_loss's diagnostics (and fused penalty) for forward
         self.action_dim = _last_module(flow_policy).module.action_dim
         self.out_keys = [
             "loss_flow",
@@ -167,58 +170,80 @@ class PQLLoss(FQLLoss):
         """The velocity field as a function of the (flattened) noisy action alone."""
         return _VelocityField(self, flow_td, shape)
 
-    def flow_loss(self, tensordict: TensorDictBase):
-        """The Beta-weighted flow loss (eq. 11) and the Jacobian penalty (eq. 7, 9).
+    def _interpolant(self, action: torch.Tensor, *, beta_time: bool):
+        """``(a_t, x0, t, w_t)``: ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``, t from the
+        Beta sampler (``w_t`` its eq. 11 weight) or, without one, uniform (``w_t`` None)."""
+        noise = torch.randn_like(action)
+        if beta_time and self.time_sampler is not None:
+            time, weight = self.time_sampler.sample(action[..., :1].shape, device=action.device, dtype=action.dtype)
+        else:
+            time, weight = torch.rand_like(action[..., :1]), None
+        return (1 - time) * noise + time * action, noise, time, weight
 
-        Returns:
-            ``(loss_flow, loss_pde, metadata)``; ``loss_pde`` is ``None`` without
-            a regularizer. ``loss_pde`` already carries the weight ``lambda`` (over
-            the action dimension with ``per_coordinate``, the default).
+    def _flow_td(self, tensordict: TensorDictBase, time: torch.Tensor, rows: int | None = None) -> TensorDictBase:
+        """The velocity field's inputs at time ``time`` (for the first ``rows`` flattened rows)."""
+        flow_td = tensordict.select(*self.flow_velocity.in_keys, strict=False)
+        if rows is not None:
+            flow_td = flow_td.reshape(-1)[:rows]  # indexing makes a new TensorDict
+        flow_td.set(self.time_key, time)
+        return flow_td
+
+    def flow_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The Beta-weighted flow loss (eq. 11), ``E_t[w_t mean_d (u(s, a_t, t) - (a - x0))^2]``.
+
+        Returns the reduced loss, as :meth:`FQLLoss.flow_loss` does (without a time
+        sampler it *is* FQL's: uniform t, no weight). With ``time="shared"`` the
+        penalty at the same ``a_t`` is computed in the same pass, for :meth:`forward`.
         """
         action = tensordict.get(self.tensor_keys.action)
-        noise = torch.randn_like(action)
-        if self.time_sampler is None:
-            time, weight = torch.rand_like(action[..., :1]), None
-        else:
-            time, weight = self.time_sampler.sample(action[..., :1].shape, device=action.device, dtype=action.dtype)
-        interpolant = (1 - time) * noise + time * action
-        flow_td = tensordict.select(*self.flow_velocity.in_keys, strict=False)
-        flow_td.set(self.time_key, time)
+        interpolant, noise, time, weight = self._interpolant(action, beta_time=True)
         regularizer = self.jacobian_regularizer
-        batch_shape = action.shape[:-1]
-        penalty = None
+        fused = regularizer is not None and regularizer.time == "shared"
         with self.flow_policy_params.to_module(self.flow_policy):
-            velocity_fn = self._velocity_fn(flow_td, action.shape)
+            velocity_fn = self._velocity_fn(self._flow_td(tensordict, time), action.shape)
             flat = interpolant.reshape(-1, action.shape[-1])
-            if regularizer is not None and regularizer.time == "shared":
+            if fused:
                 velocity, penalty = regularizer.value_and_penalty(velocity_fn, flat)
             else:
-                velocity = velocity_fn(flat)
-            if regularizer is not None and regularizer.time == "uniform":
-                rows = flat.shape[0]
-                used = regularizer.subbatch_size(rows)  # the first rows only, if batch_fraction < 1
-                pde_action = action.reshape(rows, -1)[:used]
-                pde_noise = torch.randn_like(pde_action)
-                pde_time = torch.rand_like(pde_action[..., :1])
-                pde_td = flow_td.reshape(rows)[:used]  # indexing makes a new TensorDict: flow_td is untouched
-                pde_td.set(self.time_key, pde_time)
-                pde_point = (1 - pde_time) * pde_noise + pde_time * pde_action
-                penalty = regularizer.penalty_per_sample(self._velocity_fn(pde_td, pde_action.shape), pde_point)
-                penalty = regularizer.spread(penalty, rows)
-        velocity = velocity.reshape(action.shape)
-        error = (velocity - (action - noise)).square().mean(-1)
+                velocity, penalty = velocity_fn(flat), None
+        error = (velocity.reshape(action.shape) - (action - noise)).square().mean(-1)
         metadata = {}
         if weight is not None:
             weight = weight.squeeze(-1)
             error = weight * error
             metadata["time_weight"] = weight.detach().mean()
-        loss_flow = self.reduce_loss(error, tensordict)
-        loss_pde = None
-        if penalty is not None:
-            penalty = penalty.reshape(batch_shape)
-            metadata["jacobian_norm_sq"] = penalty.detach().mean()
-            loss_pde = regularizer.loss_weight(action.shape[-1]) * self.reduce_loss(penalty, tensordict)
-        return loss_flow, loss_pde, metadata
+        if fused:
+            metadata.update(self._pde_terms(penalty, tensordict, action))
+        self._flow_outputs = metadata  # read by forward: FQLLoss.forward keeps only the loss
+        return self.reduce_loss(error, tensordict)
+
+    def pde_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """The paper's L_PDE, ``lambda E||d u(s, a_t, t) / d a_t||_F^2`` (eq. 7, Hutchinson eq. 9).
+
+        Returns ``(loss_pde, metadata)``: the reduced penalty with ``lambda`` (over the
+        action dimension with ``per_coordinate``, the default) and the detached
+        ``jacobian_norm_sq`` (its mean before ``lambda``). ``a_t`` has its own noise and
+        uniform t (``time="uniform"``), or Beta t like the flow loss (``time="shared"``;
+        :meth:`forward` then takes it at the flow loss's own ``a_t``, in the same pass).
+        """
+        regularizer = self.jacobian_regularizer
+        if regularizer is None:
+            raise RuntimeError("PQLLoss.pde_loss: this loss has no jacobian_regularizer")
+        action = tensordict.get(self.tensor_keys.action)
+        rows = action.reshape(-1, action.shape[-1]).shape[0]
+        used = regularizer.subbatch_size(rows)  # the first rows only, if batch_fraction < 1
+        sub_action = action.reshape(rows, -1)[:used]
+        point, _, time, _ = self._interpolant(sub_action, beta_time=regularizer.time == "shared")
+        sub_td = self._flow_td(tensordict, time, rows=used)
+        with self.flow_policy_params.to_module(self.flow_policy):
+            penalty = regularizer.penalty_per_sample(self._velocity_fn(sub_td, sub_action.shape), point)
+        metadata = self._pde_terms(regularizer.spread(penalty, rows), tensordict, action)
+        return metadata.pop("loss_pde"), metadata
+
+    def _pde_terms(self, penalty: torch.Tensor, tensordict: TensorDictBase, action: torch.Tensor) -> dict:
+        penalty = penalty.reshape(action.shape[:-1])
+        weight = self.jacobian_regularizer.loss_weight(action.shape[-1])
+        return {"loss_pde": weight * self.reduce_loss(penalty, tensordict), "jacobian_norm_sq": penalty.detach().mean()}
 
     def _check_input(self, tensordict: TensorDictBase) -> None:
         keys = set(tensordict.keys(include_nested=True, leaves_only=True))
@@ -236,33 +261,14 @@ class PQLLoss(FQLLoss):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """FQLLoss's outputs (with this flow loss) plus ``loss_pde`` and the diagnostics."""
         self._check_input(tensordict)
-        loss_flow, loss_pde, flow_metadata = self.flow_loss(tensordict)
-        loss_actor, actor_metadata = self.actor_loss(tensordict)
-        loss_qvalue, critic_metadata = self.qvalue_loss(tensordict)
-        tensordict.set(self.tensor_keys.priority, critic_metadata.pop("td_error"))
-        losses = {"loss_flow": loss_flow}
-        if loss_pde is not None:
-            losses["loss_pde"] = loss_pde
-        result = TensorDict(
-            {
-                **losses,
-                "loss_actor": loss_actor,
-                "loss_qvalue": loss_qvalue,
-                **flow_metadata,
-                **actor_metadata,
-                **critic_metadata,
-            }
-        )
-        self._clear_weakrefs(
-            tensordict,
-            result,
-            "flow_policy_params",
-            "actor_network_params",
-            "qvalue_network_params",
-            "target_qvalue_network_params",
-        )
-        return result
+        result = super().forward(tensordict)
+        extra, self._flow_outputs = self._flow_outputs, {}
+        if self.jacobian_regularizer is not None and "loss_pde" not in extra:
+            loss_pde, metadata = self.pde_loss(tensordict)
+            extra = {**extra, "loss_pde": loss_pde, **metadata}
+        return result.update(extra)
 
 
 class _VelocityField:
@@ -288,9 +294,11 @@ class _VelocityField:
         operator = self.loss.flow_velocity
         model = getattr(operator, "module", None)
         if type(operator) is not TensorDictModule or type(model) is not FlowMatchingModel:
-            return None  # encoders, or a model whose velocity may differ from FlowMatchingModel's
+            return _slow_jvp(f"the velocity operator is a {type(operator).__name__} over a {type(model).__name__}, "
+                             "not a TensorDictModule over a FlowMatchingModel")
         if has_hooks(operator) or has_hooks(model) or not supports_mlp_jvp(model.velocity_network):
-            return None
+            return _slow_jvp(f"the velocity network ({type(model.velocity_network).__name__}) is not a hook-free "
+                             "Linear/GELU MLP")
         observation = self.flow_td.get(operator.in_keys[0])
         time = self.flow_td.get(self.loss.time_key)
         if observation.shape[:-1] != self.shape[:-1] or time.shape != (*self.shape[:-1], 1):
@@ -300,6 +308,13 @@ class _VelocityField:
         inputs = torch.cat((observation, action, time.reshape(rows, -1)), -1)  # FlowMatchingModel.velocity's order
         columns = slice(observation.shape[-1], observation.shape[-1] + width)
         return mlp_jvp(model.velocity_network, inputs, tangents, columns)
+
+
+def _slow_jvp(reason: str) -> None:
+    """Says (once per reason) that the Jacobian penalty takes ``torch.func.jvp``: slower, and left
+    out of ``torch.compile``."""
+    warnings.warn(f"PQLLoss: {reason}, so the Jacobian penalty uses torch.func.jvp (slower, not compiled)", RuntimeWarning)
+    return None
 
 
 class MissingKeyError(KeyError):

@@ -43,9 +43,9 @@ class BetaTimeSampler(TensorDictModuleBase):
 
     Keyword Args:
         time_key (NestedKey, optional): where :meth:`forward` writes times.
-            Defaults to ``("pql", "time")``.
+            Defaults to ``("fql", "time")``, the time key of FQLLoss and PQLLoss.
         weight_key (NestedKey, optional): where :meth:`forward` writes weights.
-            Defaults to ``("pql", "time_weight")``.
+            Defaults to ``("fql", "time_weight")``.
 
     Examples:
         >>> sampler = BetaTimeSampler(3.0)
@@ -59,8 +59,8 @@ class BetaTimeSampler(TensorDictModuleBase):
         beta: float | None = None,
         weighting: str = "paper",
         *,
-        time_key: NestedKey = ("pql", "time"),
-        weight_key: NestedKey = ("pql", "time_weight"),
+        time_key: NestedKey = ("fql", "time"),
+        weight_key: NestedKey = ("fql", "time_weight"),
     ) -> None:
         super().__init__()
         beta = alpha if beta is None else beta

@@ -37,7 +37,8 @@ NOT_SAVED = ("replay_buffer",)  # the offline dataset is data, not state: never 
 
 
 def flush_denormals() -> float:
-    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``) for the process.
+    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``); :func:`train`
+    does it for the run and restores the caller's setting after, ``torchrl-pql`` for the process.
 
     Denormals slow CPU kernels as they accumulate in long compiled runs
     (``benchmarks/speed.py --no-flush-denormal`` measures it). The setting is per
@@ -190,9 +191,23 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.trainer.threads:
         torch.set_num_threads(cfg.trainer.threads)
+    flushing = denormals_flushed()
     if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
         log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
             "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
+    try:
+        return _train(cfg, dataset, run_dir, resume=resume, log=log)
+    finally:
+        if cfg.trainer.flush_denormal and not flushing:
+            torch.set_flush_denormal(False)  # as the caller had it (this thread's setting)
+
+
+def denormals_flushed() -> bool:
+    """Whether this thread flushes denormal floats to zero now (torch has no getter: a probe)."""
+    return bool((torch.tensor([1e-39]) * 1.0 == 0).item())
+
+
+def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, resume: bool, log) -> dict:
     import random
 
     import numpy as np
