@@ -1,5 +1,6 @@
 """End to end through the console script: generate -> train -> eval -> resume, on tiny data."""
 import json
+import signal
 import subprocess
 import sys
 
@@ -142,3 +143,24 @@ def test_evaluation_does_not_perturb_training(data_dir, tmp_path):
     assert len(histories["1"]["eval"]) == 3 and not histories["0"]["eval"]
     keys = ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "grad_norm")
     assert [[r[k] for k in keys] for r in histories["0"]["train"]] == [[r[k] for k in keys] for r in histories["1"]["train"]]
+
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_checkpoints_and_exits_130(data_dir, tmp_path, sig):
+    from test_trainer import wait_for
+
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torchrl_pql.cli", "train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run),
+         *TINY, "--steps", "10000000", "--log-interval", "1", "--eval-episodes", "0", "--checkpoint-interval", "1000000"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    wait_for(run / "logs" / "scalars" / "train" / "loss_flow.csv")
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert f"torchrl-pql: interrupted: {signal.Signals(sig).name} at step" in err
+    checkpoints = sorted((run / "checkpoints").iterdir())
+    assert len(checkpoints) == 1 and int(checkpoints[0].name.split("-")[1]) > 0

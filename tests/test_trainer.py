@@ -91,7 +91,8 @@ def test_atomic_write_keeps_the_old_file_on_a_crash(tmp_path):
 
     module = Crashing(2, 1)
     rotation = BestCheckpointRotation(tmp_path, keep_last=2)
-    checkpoint = Checkpoint(model=module, run_state={"step": 1})
+    # components are written in name order: "a_first" is on disk when "model" crashes
+    checkpoint = Checkpoint(a_first=torch.nn.Linear(64, 64), model=module, run_state={"step": 1})
     first = rotation.save(checkpoint, step=1, metadata={"step": 1})
     module.crash = True
     with pytest.raises(OSError, match="disk full"):
@@ -136,6 +137,14 @@ def test_invalid_config_fails_before_training(tmp_path):
         train(config(tmp_path, device="gpu0"), synthetic_dataset())
 
 
+def wait_for(path, timeout=120):
+    """Polls until ``path`` exists (a run's first log file means training has started)."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert time.monotonic() < deadline, f"{path} did not appear in {timeout} s"
+        time.sleep(0.1)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signals_write_a_checkpoint(tmp_path, sig):
     script = (
@@ -143,13 +152,13 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
         "from helpers import synthetic_dataset\n"
         "from test_trainer import config\n"
         "from torchrl_pql.trainer import train, Interrupted\n"
-        "cfg = config(%r, hidden_sizes=[16], steps=10**7, log_interval=10**6, checkpoint_interval=10**6)\n"
+        "cfg = config(%r, hidden_sizes=[16], steps=10**7, log_interval=1, checkpoint_interval=10**6)\n"
         "print('started', flush=True)\n"
         "try:\n    train(cfg, synthetic_dataset())\nexcept Interrupted as e:\n    print('interrupted', e, flush=True); sys.exit(130)\n"
     ) % (os.path.dirname(__file__), str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "started"
-    time.sleep(4)
+    wait_for(tmp_path / "logs" / "scalars" / "train" / "loss_flow.csv")  # training has taken a step
     proc.send_signal(sig)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, out
@@ -208,7 +217,9 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("mode", ["default", "reduce-overhead"])  # CUDA graphs are skipped on CPU
 def test_compiled_training_runs(tmp_path, mode):
-    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode), synthetic_dataset())
+    messages = []
+    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode), synthetic_dataset(), log=messages.append)
+    assert not any("torch.compile failed" in m for m in messages)  # compiled, not the eager fallback
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 
