@@ -89,6 +89,16 @@ def test_beta_time_changes_only_the_flow_term(networks, batch):
     b = pql(batch.clone())
     assert torch.equal(a["loss_flow"], b["loss_flow"])  # Beta(1, 1) draws with torch.rand
     assert torch.equal(a["loss_qvalue"], b["loss_qvalue"])
+    # The paper's Beta(3, 3) with its weight: the flow term changes, the actor and critic terms do not.
+    paper = make_loss(networks, time_sampler=BetaTimeSampler(3.0), jacobian_regularizer=None)
+    paper.load_state_dict(fql.state_dict())
+    for method in ("flow_loss", "actor_loss", "qvalue_loss"):
+        torch.manual_seed(2)
+        ours = getattr(paper, method)(batch.clone())
+        torch.manual_seed(2)
+        theirs = getattr(fql, method)(batch.clone())
+        ours, theirs = (x[0] if isinstance(x, tuple) else x for x in (ours, theirs))
+        assert torch.equal(ours, theirs) == (method != "flow_loss"), method
 
 
 @pytest.mark.parametrize("reduction", ["none", "mean", "sum"])

@@ -22,10 +22,17 @@ def test_plain_torchrl_loop():
     loss = PQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
     loss.make_value_estimator(gamma=0.99)
     updater = SoftUpdate(loss, tau=0.005)
-    optim = torch.optim.Adam(loss.parameters(), 3e-4)
+    optim = torch.optim.Adam(loss.parameters(), 1e-3)
     buffer = make_buffer()
-    first = None
-    for _ in range(20):
+    held_out, targets = make_batch(batch=64, seed=1), loss.target_qvalue_network_params.clone()
+
+    def flow_loss():  # the same draws each time, on the same batch
+        with torch.no_grad(), torch.random.fork_rng():
+            torch.manual_seed(123)
+            return loss.flow_loss(held_out.clone()).item()
+
+    before = flow_loss()
+    for _ in range(100):
         out = loss(buffer.sample())
         total = sum(out[k] for k in loss.out_keys)
         assert torch.isfinite(total)
@@ -33,8 +40,8 @@ def test_plain_torchrl_loop():
         total.backward()
         optim.step()
         updater.step()
-        first = first if first is not None else out["loss_flow"].item()
-    assert out["loss_flow"].item() < first * 1.5
+    assert flow_loss() < 0.95 * before  # it learns (random data: the floor is high; without steps it is equal)
+    assert not (loss.target_qvalue_network_params == targets).all()  # targets track the critics
 
 
 def test_fql_trainer_runs_pql_unchanged():
