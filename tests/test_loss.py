@@ -442,3 +442,18 @@ def test_penalty_is_taken_at_the_interpolant(networks, batch, time_mode):
         jac = torch.autograd.functional.jacobian(lambda a: _velocity(loss, observation[i], a, time[i]), a_t[i])
         norms.append(jac.square().sum())
     torch.testing.assert_close(out["jacobian_norm_sq"], torch.stack(norms).mean(), rtol=1e-4, atol=1e-6)
+
+
+def test_forward_draws_in_the_order_seeded_runs_rely_on(networks, batch):
+    # forward = flow term (noise, t), then the uniform-time penalty (its noise, t), then FQL's
+    # actor and critic terms: the order of 0.1.0, so a seeded run gives the same numbers.
+    loss = make_loss(networks)
+    torch.manual_seed(4)
+    out = loss(batch.clone())
+    torch.manual_seed(4)
+    flow = loss.flow_loss(batch.clone())
+    pde, _ = loss.pde_loss(batch.clone())
+    actor, _ = loss.actor_loss(batch.clone())
+    critic, _ = loss.qvalue_loss(batch.clone())
+    for key, value in [("loss_flow", flow), ("loss_pde", pde), ("loss_actor", actor), ("loss_qvalue", critic)]:
+        assert torch.equal(out[key], value), key

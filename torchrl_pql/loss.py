@@ -116,7 +116,8 @@ class PQLLoss(FQLLoss):
         )
         self.time_sampler = time_sampler
         self.jacobian_regularizer = jacobian_regularizer
-        self._flow_outputs: dict = {}  # flow_loss's diagnostics (and fused penalty) for forward
+        self._flow_outputs: dict = {}  # flow_loss's diagnostics (and, in forward, the penalty) for forward
+        self._in_forward = False
         self.action_dim = _last_module(flow_policy).module.action_dim
         self.out_keys = [
             "loss_flow",
@@ -192,8 +193,9 @@ class PQLLoss(FQLLoss):
         """The Beta-weighted flow loss (eq. 11), ``E_t[w_t mean_d (u(s, a_t, t) - (a - x0))^2]``.
 
         Returns the reduced loss, as :meth:`FQLLoss.flow_loss` does (without a time
-        sampler it *is* FQL's: uniform t, no weight). With ``time="shared"`` the
-        penalty at the same ``a_t`` is computed in the same pass, for :meth:`forward`.
+        sampler it *is* FQL's: uniform t, no weight). Called by :meth:`forward`, it also
+        takes the penalty: at the same ``a_t`` in the same pass (``time="shared"``), or
+        by :meth:`pde_loss` right after its own draws.
         """
         action = tensordict.get(self.tensor_keys.action)
         interpolant, noise, time, weight = self._interpolant(action, beta_time=True)
@@ -214,6 +216,11 @@ class PQLLoss(FQLLoss):
             metadata["time_weight"] = weight.detach().mean()
         if fused:
             metadata.update(self._pde_terms(penalty, tensordict, action))
+        elif regularizer is not None and self._in_forward:
+            # In forward the uniform-time penalty draws right after the flow term, as it always
+            # has: seeded runs keep their numbers.
+            loss_pde, pde_metadata = self.pde_loss(tensordict)
+            metadata.update(loss_pde=loss_pde, **pde_metadata)
         self._flow_outputs = metadata  # read by forward: FQLLoss.forward keeps only the loss
         return self.reduce_loss(error, tensordict)
 
@@ -263,11 +270,12 @@ class PQLLoss(FQLLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """FQLLoss's outputs (with this flow loss) plus ``loss_pde`` and the diagnostics."""
         self._check_input(tensordict)
-        result = super().forward(tensordict)
+        self._in_forward = True
+        try:
+            result = super().forward(tensordict)
+        finally:
+            self._in_forward = False
         extra, self._flow_outputs = self._flow_outputs, {}
-        if self.jacobian_regularizer is not None and "loss_pde" not in extra:
-            loss_pde, metadata = self.pde_loss(tensordict)
-            extra = {**extra, "loss_pde": loss_pde, **metadata}
         return result.update(extra)
 
 
