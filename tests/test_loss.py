@@ -262,14 +262,16 @@ def test_torch_compile_matches_eager(networks, batch, monkeypatch):
         raise AssertionError("the generic torch.func.jvp path ran")
 
     monkeypatch.setattr(jacobian, "_func_jvp", no_generic_path)
-    monkeypatch.setattr(inductor_config, "fallback_random", True)  # eager's random draws
     # The exact shared-time penalty draws nothing beyond the flow loss's noise and time, so the
     # flow terms see the same numbers compiled and eager (later draws may come in another order).
     loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time="shared"))
     torch.manual_seed(0)
     eager = loss(batch.clone())
     torch.manual_seed(0)
-    compiled = torch.compile(loss)(batch.clone())
+    # eager's random draws; config.patch restores the option (monkeypatch deleted it afterwards,
+    # and every later compilation in the process failed)
+    with inductor_config.patch(fallback_random=True):
+        compiled = torch.compile(loss)(batch.clone())
     for key in ("loss_flow", "loss_pde", "jacobian_norm_sq"):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-4, atol=1e-6)
     default = make_loss(networks)  # the default (Hutchinson, uniform time) compiles too

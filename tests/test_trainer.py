@@ -219,7 +219,7 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
 def test_compiled_training_runs(tmp_path, mode):
     messages = []
     metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode), synthetic_dataset(), log=messages.append)
-    assert not any("torch.compile failed" in m for m in messages)  # compiled, not the eager fallback
+    assert not any("torch.compile failed" in m for m in messages), messages  # compiled, not the eager fallback
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 
