@@ -9,6 +9,8 @@ import pytest
 from helpers import create_minari_dataset
 from torchrl_pql.cli import main
 
+pytestmark = pytest.mark.slow  # every test here runs the console script end to end
+
 TINY = ["--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress"]
 
 
@@ -164,3 +166,16 @@ def test_a_signal_checkpoints_and_exits_130(data_dir, tmp_path, sig):
     assert f"torchrl-pql: interrupted: {signal.Signals(sig).name} at step" in err
     checkpoints = sorted((run / "checkpoints").iterdir())
     assert len(checkpoints) == 1 and int(checkpoints[0].name.split("-")[1]) > 0
+
+
+def test_diagnose_a_trained_run(data_dir, tmp_path, capsys):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    assert main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "2",
+                 "--eval-episodes", "0"]) == 0
+    capsys.readouterr()
+    assert main(["diagnose", str(run), "--batch", "64", "--out", str(tmp_path / "flow"), "--data-dir", str(data_dir)]) == 0
+    assert "| run | pql | 0.015 | 2 |" in capsys.readouterr().out
+    result = json.loads((tmp_path / "flow.json").read_text())[0]
+    assert len(result["jacobian_norm_sq"]) == 20 and result["batch"] == 64
+    assert (tmp_path / "flow.png").stat().st_size > 1000

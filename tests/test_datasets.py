@@ -78,14 +78,15 @@ def test_action_mapping_both_ways():
     from tensordict import TensorDict
     from torchrl.modules import OneStepPolicy
 
-    from torchrl_pql.evaluate import EvalPolicy
+    from torchrl_pql.evaluate import EvalPolicy, action_scaling
 
+    scaling = action_scaling(low, high)  # what the evaluation environment applies to the policy's action
     for row_unit, row_env in zip(unit, action):  # a one-step policy that always outputs row_unit
         network = torch.nn.Linear(4 + 2, 2)
         torch.nn.init.zeros_(network.weight)
         network.bias.data = torch.tensor(row_unit, dtype=torch.float32)
-        out = EvalPolicy(OneStepPolicy(network, 2, in_keys=["observation"]), low, high)(TensorDict(observation=torch.zeros(4)))
-        torch.testing.assert_close(out["action"], torch.tensor(row_env, dtype=torch.float32))
+        out = EvalPolicy(OneStepPolicy(network, 2, in_keys=["observation"]))(TensorDict(observation=torch.zeros(4)))
+        torch.testing.assert_close(scaling.inv(out)["action"], torch.tensor(row_env, dtype=torch.float32))
 
 
 def _write_bad(path, **changes):

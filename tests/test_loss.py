@@ -103,11 +103,18 @@ def test_beta_time_changes_only_the_flow_term(networks, batch):
 
 @pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
 def test_reductions(networks, batch, reduction):
+    per_sample = make_loss(networks, reduction="none")
     loss = make_loss(networks, reduction=reduction)
-    out = loss(batch)
-    for key in loss.out_keys:
-        expected = batch.batch_size if reduction == "none" else torch.Size([])
-        assert out[key].shape == expected, key
+    loss.load_state_dict(per_sample.state_dict())
+    torch.manual_seed(0)
+    rows = per_sample(batch.clone())
+    torch.manual_seed(0)
+    out = loss(batch.clone())
+    for key in loss.out_keys:  # the same per-sample terms, reduced as asked
+        assert rows[key].shape == batch.batch_size, key
+        expected = {"none": rows[key], "mean": rows[key].mean(), "sum": rows[key].sum()}[reduction]
+        assert out[key].shape == expected.shape, key
+        torch.testing.assert_close(out[key], expected, msg=key)
 
 
 def test_reduction_consistency(networks, batch):
@@ -211,10 +218,23 @@ def test_variants(networks, batch, variant):
     assert (loss.jacobian_regularizer is None) == (spec["penalty"] is None)
     if spec["penalty"] is not None:
         assert loss.jacobian_regularizer.penalty == spec["penalty"]
-    out = loss(batch)
+    torch.manual_seed(0)
+    out = loss(batch.clone())
     total = sum(out[k] for k in loss.out_keys)
     assert torch.isfinite(total)
     total.backward()
+    assert ("loss_pde" in out.keys()) == (spec["penalty"] is not None)
+    assert ("time_weight" in out.keys()) == spec["beta_time"]
+    # each variant differs from its neighbour in its own piece only: Beta time changes the flow
+    # term, the penalty adds loss_pde and leaves the flow term as it is (seeded alike)
+    twin = {"pql": "no_pde", "uniform_time": "fql", "divergence": "no_pde", "no_pde": "fql", "fql": None}[variant]
+    if twin is not None:
+        other = PQLLoss.from_variant(twin, *networks)
+        other.make_value_estimator(gamma=0.99)
+        torch.manual_seed(0)
+        theirs = other(batch.clone())
+        same_flow = spec["beta_time"] == VARIANTS[twin]["beta_time"]
+        assert torch.equal(out["loss_flow"], theirs["loss_flow"]) == same_flow, (variant, twin)
 
 
 def test_shared_and_uniform_time_both_give_gradients(networks, batch):
@@ -243,12 +263,17 @@ def test_errors_name_the_fault(networks, batch):
         PQLLoss(*networks, time_sampler="beta")
 
 
-def test_batch_dims_beyond_one(networks):
-    loss = make_loss(networks, reduction="none", jacobian_regularizer=JacobianRegularizer(time="shared"))
-    td = make_batch(batch=12).reshape(3, 4)
-    out = loss(td)
-    for key in loss.out_keys:
+@pytest.mark.parametrize("time", ["shared", "uniform"])
+def test_batch_dims_beyond_one(networks, time):
+    loss = make_loss(networks, reduction="none", jacobian_regularizer=JacobianRegularizer(time=time))
+    flat = make_batch(batch=12)
+    torch.manual_seed(0)
+    out = loss(flat.reshape(3, 4))
+    torch.manual_seed(0)
+    reference = loss(flat)
+    for key in loss.out_keys:  # a [3, 4] batch is the 12 rows, laid out in 3 x 4
         assert out[key].shape == (3, 4), key
+        torch.testing.assert_close(out[key].reshape(-1), reference[key], msg=key)
 
 
 def test_torch_compile_matches_eager(networks, batch, monkeypatch):

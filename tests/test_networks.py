@@ -46,3 +46,25 @@ def test_activation_choice():
     assert 1e-4 < gap < 5e-4  # the documented difference between the two
     with pytest.raises(ValueError, match="activation.*relu"):
         make_pql_networks(4, 2, activation="relu")
+
+
+def test_policy_networks_are_torchrl_mlps_with_fqls_init_and_the_fast_jvp():
+    from torchrl.modules import MLP
+
+    from torchrl_pql.jacobian import supports_mlp_jvp
+    from torchrl_pql.networks import mlp
+
+    torch.manual_seed(0)
+    flow, actor, critics = make_pql_networks(6, 3, hidden_sizes=[16, 16], activation="gelu_tanh")
+    velocity = flow.module.velocity_network
+    assert type(velocity) is MLP and type(actor.module.network) is MLP and supports_mlp_jvp(velocity)
+    assert all(layer.approximate == "tanh" for layer in velocity if isinstance(layer, torch.nn.GELU))
+    torch.manual_seed(0)
+    reference = mlp(6 + 3 + 1, 3, [16, 16], activation="gelu_tanh")  # FQL's layers, built by hand
+    assert list(velocity.state_dict()) == list(reference.state_dict())  # checkpoints keep their keys
+    for a, b in zip(velocity.state_dict().values(), reference.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)  # the same draws: a seed gives the same weights
+    x = torch.randn(4, 10)
+    torch.testing.assert_close(velocity(x), reference(x))
+    # the critic's LayerNorm follows the activation (FQL), which torchrl's MLP cannot express
+    assert [type(m).__name__ for m in critics[0].module.network][:3] == ["Linear", "GELU", "LayerNorm"]

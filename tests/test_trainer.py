@@ -259,3 +259,18 @@ def test_training_restores_the_callers_denormal_setting(tmp_path):
     train(config(tmp_path / "on", steps=2), synthetic_dataset())
     assert denormals_flushed()
     torch.set_flush_denormal(False)
+
+
+def test_jacobian_warmup_ramps_lambda_from_zero_and_resumes_on_schedule(tmp_path):
+    data = synthetic_dataset()
+    ramp = {"loss.jacobian_regularizer.warmup_steps": 10}
+    history = train(config(tmp_path / "full", steps=14, **ramp), data)["train"]
+    for row in history:  # update k (1-based) uses lambda (k - 1) / 10, per coordinate
+        expected = 0.015 / 3 * min(1.0, (row["step"] - 1) / 10)
+        assert row["loss_pde"] == pytest.approx(expected * row["jacobian_norm_sq"], rel=1e-5, abs=1e-12)
+    assert history[0]["loss_pde"] == 0.0 and history[0]["jacobian_norm_sq"] > 0
+    train(config(tmp_path / "split", steps=10, **ramp), data)
+    resumed = train(config(tmp_path / "split", steps=14, **ramp), data, resume=True)["train"]
+    assert [r["loss_pde"] for r in resumed[10:]] == [r["loss_pde"] for r in history[10:]]
+    constant = train(config(tmp_path / "paper", steps=2), data)["train"]
+    assert constant[0]["loss_pde"] == pytest.approx(0.015 / 3 * constant[0]["jacobian_norm_sq"], rel=1e-5)

@@ -7,6 +7,8 @@
     torchrl-pql eval RUN_DIR --episodes 50
     torchrl-pql generate cube-single --episodes 1000
     torchrl-pql info ogbench:cube-single-play-singletask-v0
+    torchrl-pql diagnose RUN_DIR [RUN_DIR ...] --out flow
+    torchrl-pql sweep DATASET --variants pql fql --seeds 0 1 2 trainer.steps=40000 --cluster slurm --partition gpu
 
 The ``train`` flags are generated from ``torchrl_pql.config``: one ``--flag`` per
 field (its help and choices come from the field), and any field by its dotted
@@ -22,10 +24,11 @@ import pathlib
 import re
 import sys
 
-from torchrl_pql.config import PQLConfig, apply, from_dict, leaves
+from torchrl_pql.config import PQLConfig, apply, leaves
 from torchrl_pql.data.datasets import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
-from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES, task_preset
+from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES
+from torchrl_pql.sweep import CLUSTERS
 
 
 class CLIError(Exception):
@@ -86,6 +89,34 @@ def build_parser() -> argparse.ArgumentParser:
     generate.add_argument("--overwrite", action="store_true")
     generate.add_argument("--no-progress", action="store_true")
 
+    sweep = commands.add_parser("sweep", help="datasets x variants x seeds x a grid, through submitit (SLURM or local)")
+    sweep.add_argument("datasets", nargs="+", help="dataset names as for train; then any key=value overrides for every run")
+    sweep.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
+                       help="variants, each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
+    sweep.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                       help="a hyperparameter axis, repeatable (every combination runs)")
+    sweep.add_argument("--sweep-dir", help="runs, results and submitit logs (default: <data-dir>/sweeps/sweep)")
+    sweep.add_argument("--results-dir", help="per-run result files (default: <sweep-dir>/results)")
+    sweep.add_argument("--final-episodes", type=int, default=50, help="episodes of each run's final evaluation (0: none)")
+    sweep.add_argument("--cluster", choices=CLUSTERS, default="local", help="slurm: one array job per run; local: processes; debug: here")
+    sweep.add_argument("--parallel", type=int, default=1, help="local: runs at once (threads split between them)")
+    sweep.add_argument("--partition", help="slurm partition")
+    sweep.add_argument("--gpus-per-job", type=int, default=0)
+    sweep.add_argument("--cpus-per-job", type=int, default=None, help="slurm: CPUs per job (default 2)")
+    sweep.add_argument("--time-limit", type=int, default=24 * 60, help="minutes per job (submitit requeues it at the limit)")
+    sweep.add_argument("--array-parallelism", type=int, default=64, help="slurm: array jobs running at once")
+    sweep.add_argument("--no-wait", action="store_true", help="submit and return (run the same command later to aggregate)")
+    sweep.add_argument("--collect", action="store_true", help="only aggregate the finished runs")
+    sweep.add_argument("--data-dir")
+
+    diagnose = commands.add_parser("diagnose", help="the flow's Jacobian norm over t, path straightness, noise sensitivity")
+    diagnose.add_argument("run_dirs", nargs="+")
+    diagnose.add_argument("--out", help="writes <out>.json, .md and .png (default: print only)")
+    diagnose.add_argument("--batch", type=int, default=1024, help="dataset transitions measured")
+    diagnose.add_argument("--best", action="store_true", help="the best-evaluated checkpoint instead of the newest")
+    diagnose.add_argument("--data-dir")
+
     info = commands.add_parser("info", help="print a dataset's summary")
     info.add_argument("dataset")
     info.add_argument("--data-dir")
@@ -118,23 +149,17 @@ def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, 
 
 def cmd_train(args, overrides: list[str]) -> int:
     from torchrl_pql.report import plot_curves, summary_table
-    from torchrl_pql.trainer import train
+    from torchrl_pql.trainer import configure, train
 
     explicit = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
     requested = apply(apply(PQLConfig(), explicit), overrides)  # what the user asked for, before presets
     data_dir = _data_dir(requested.data.data_dir)
     spec = args.dataset or requested.data.dataset
-    embedded = spec is None
-    if embedded:
+    if spec is None:  # the embedded default: its data, then its settings under the user's
         spec = str(generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0))
-    dataset = load_dataset(spec, data_dir=data_dir, task=requested.data.task)
+        explicit = {**EMBEDDED_DEFAULT, **explicit}
+    cfg, dataset = configure(spec, overrides, explicit, preset=not args.no_preset, data_dir=data_dir)
     print(dataset.summary(), flush=True)
-    values: dict = {} if args.no_preset else dict(task_preset(dataset.name))
-    if embedded:
-        values.update(EMBEDDED_DEFAULT)
-    values.update(explicit)
-    values["data.dataset"] = spec
-    cfg = apply(apply(PQLConfig(), values), overrides)
     cfg.trainer.run_dir = _resolve_run_dir(cfg, dataset.name, data_dir, args.resume)
     print(f"run directory {cfg.trainer.run_dir}", flush=True)
     metrics = train(cfg, dataset, resume=args.resume)
@@ -145,31 +170,14 @@ def cmd_train(args, overrides: list[str]) -> int:
 
 
 def cmd_eval(args) -> int:
-    from torchrl.checkpoint import Checkpoint
-
-    from torchrl_pql.evaluate import evaluate
-    from torchrl_pql.trainer import BestCheckpointRotation, CHECKPOINTS, build_loss, restore_latest
+    from torchrl_pql.trainer import evaluate_run
 
     run_dir = pathlib.Path(args.run_dir)
     if not (run_dir / "config.json").is_file():
         raise CLIError(f"{run_dir} is not a run directory (no config.json)")
-    cfg = from_dict(json.loads((run_dir / "config.json").read_text()))
-    dataset = load_dataset(cfg.data.dataset, data_dir=_data_dir(args.data_dir or cfg.data.data_dir), task=cfg.data.task)
-    loss = build_loss(cfg, dataset)
-    rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
-    checkpoint = Checkpoint(loss_module=loss)
-    if args.best:
-        path = rotation.best()
-        if path is None:
-            raise CLIError(f"{run_dir} has no evaluated checkpoint (--best needs one)")
-        checkpoint.load(path, components=["loss_module"])
-    else:
-        path = restore_latest(checkpoint, rotation, log=lambda m: print(m, file=sys.stderr))
-    if path is None:
-        raise CLIError(f"{run_dir} has no readable checkpoint")
-    result = evaluate(loss.actor_network, dataset, episodes=args.episodes, seed=args.seed)
-    step = Checkpoint.manifest(path)["metadata"]["step"]
-    print(json.dumps({"run": str(run_dir), "checkpoint": path.name, "step": step, **result}, indent=2))
+    data_dir = _data_dir(args.data_dir) if args.data_dir else None
+    result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir)
+    print(json.dumps({"run": str(run_dir), **result}, indent=2))
     return 0
 
 
@@ -187,6 +195,53 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_sweep(args, overrides: list[str]) -> int:
+    from torchrl_pql import study
+    from torchrl_pql.sweep import Sweep, make_runs, parse_grid, submit, threads_per_job
+
+    data_dir = _data_dir(args.data_dir)
+    base = list(overrides)
+    if not any(o.startswith("trainer.threads=") for o in base) and args.cluster != "debug":
+        base.append(f"trainer.threads={threads_per_job(args.parallel) if args.cluster == 'local' else args.cpus_per_job or 2}")
+    if args.data_dir:
+        base.append(f"data.data_dir={data_dir}")
+    sweep_dir = pathlib.Path(args.sweep_dir) if args.sweep_dir else data_dir / "sweeps" / "sweep"
+    sweep = Sweep(sweep_dir, args.results_dir, base=tuple(base), final_episodes=args.final_episodes,
+                  data_dir=str(data_dir) if args.data_dir else None)
+    runs = make_runs(args.datasets, args.variants, args.seeds, parse_grid(args.grid))
+    if not args.collect:
+        jobs = submit(runs, sweep, cluster=args.cluster, parallel=args.parallel, partition=args.partition,
+                      gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, time_limit_min=args.time_limit,
+                      array_parallelism=args.array_parallelism)
+        finished = len(runs) - sum(1 for r in runs if not sweep.result_file(r).exists())
+        print(f"{len(runs)} runs: {finished} finished, {len(runs) - finished} submitted as {len(jobs)} {args.cluster} job(s)"
+              f" (logs in {sweep_dir / 'submitit'})", flush=True)
+        if args.no_wait:
+            return 0
+        for job in jobs:
+            job.result()  # raises with the job's traceback if a run failed
+    result = study.aggregate(study.collect(sweep, runs))
+    paths = study.write(result, sweep_dir / "summary")
+    print(study.to_markdown(result))
+    print("\n".join(str(p) for p in paths))
+    return 0
+
+
+def cmd_diagnose(args) -> int:
+    from torchrl_pql import diagnostics
+
+    data_dir = _data_dir(args.data_dir) if args.data_dir else None
+    results = [diagnostics.diagnose_run(run, batch=args.batch, best=args.best, data_dir=data_dir) for run in args.run_dirs]
+    print(diagnostics.to_markdown(results))
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps(results, indent=2))
+        out.with_suffix(".md").write_text(diagnostics.to_markdown(results))
+        print(diagnostics.plot(results, out.with_suffix(".png")))
+    return 0
+
+
 def cmd_info(args) -> int:
     print(load_dataset(args.dataset, data_dir=_data_dir(args.data_dir), task=args.task).summary())
     return 0
@@ -195,13 +250,16 @@ def cmd_info(args) -> int:
 def _split_overrides(parser, args, extra: list[str]) -> list[str]:
     """``key=value`` tokens are config overrides; anything else left over is an error."""
     tokens = ([args.dataset] if getattr(args, "dataset", None) and args.command == "train" else []) + extra
+    if args.command == "sweep":  # argparse reads key=value tokens after the datasets as datasets
+        tokens += [t for t in args.datasets if "=" in t]
+        args.datasets = [t for t in args.datasets if "=" not in t]
     overrides = [t for t in tokens if "=" in t and not t.startswith("-")]
     rest = [t for t in tokens if t not in overrides]
     if args.command == "train":
         positional = [t for t in rest if not t.startswith("-")]
         args.dataset = positional[0] if positional else None
         rest = [t for t in rest if t not in positional[:1]]
-    if rest or (overrides and args.command != "train"):
+    if rest or (overrides and args.command not in ("train", "sweep")):
         parser.error(f"unrecognized arguments: {' '.join(rest or overrides)}")
     return overrides
 
@@ -217,9 +275,9 @@ def main(argv: list[str] | None = None) -> int:
 
         flush_denormals()  # before any parallel torch work, so every torch thread inherits it
     try:
-        if args.command == "train":
-            return cmd_train(args, overrides)
-        return {"eval": cmd_eval, "generate": cmd_generate, "info": cmd_info}[args.command](args)
+        if args.command in ("train", "sweep"):
+            return {"train": cmd_train, "sweep": cmd_sweep}[args.command](args, overrides)
+        return {"eval": cmd_eval, "generate": cmd_generate, "info": cmd_info, "diagnose": cmd_diagnose}[args.command](args)
     except Interrupted as err:
         print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
         return 130

@@ -71,6 +71,7 @@ class JacobianRegularizerConfig:
                     choices=TIMES, flag="regularizer-time")
     batch_fraction: float = arg(1.0, "share of the batch the penalty is estimated on (1 = all)", flag="jacobian-batch-fraction")
     per_coordinate: bool = arg(True, "average the penalty over action coordinates like the flow loss", flag="jacobian-per-coordinate")
+    warmup_steps: int = arg(0, "gradient steps over which lambda ramps up from 0 (0: constant, the paper's)", flag="jacobian-warmup")
 
 
 @dataclass

@@ -11,16 +11,17 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Evaluator
-from torchrl.envs import DoubleToFloat, TransformedEnv
+from torchrl.envs import ActionScaling, Compose, DoubleToFloat, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.libs.gym import GymWrapper
 from torchrl.modules import OneStepPolicy
 
-from torchrl_pql.data.datasets import OfflineDataset, denormalize_actions
+from torchrl_pql.data.datasets import OfflineDataset
 
 
 class EvalPolicy(TensorDictModuleBase):
-    """The one-step policy for evaluation: fresh N(0, I) noise per step, actions in env units.
+    """The one-step policy for evaluation: fresh N(0, I) noise per step, actions in [-1, 1]
+    (the environment's :func:`action_scaling` maps them to its units, as training's data were mapped).
 
     It holds a copy of a :class:`~torchrl.modules.OneStepPolicy`'s ``module`` under
     the same name, so the training actor's weights (``TensorDict.from_module``)
@@ -29,22 +30,26 @@ class EvalPolicy(TensorDictModuleBase):
     RNG, so training's random stream (and exact resume) is untouched.
     """
 
-    def __init__(self, actor_network: OneStepPolicy, low, high, *, seed: int = 0) -> None:
+    def __init__(self, actor_network: OneStepPolicy, *, seed: int = 0) -> None:
         super().__init__()
         if not isinstance(actor_network, OneStepPolicy):
             raise TypeError(f"evaluation needs a torchrl OneStepPolicy actor, got {type(actor_network).__name__}")
         self.module = copy.deepcopy(actor_network.module)
         self.in_keys, self.out_keys = list(actor_network.in_keys[:1]), list(actor_network.out_keys)
-        self.low = torch.as_tensor(low, dtype=torch.float32)  # plain tensors: not part of the weights
-        self.high = torch.as_tensor(high, dtype=torch.float32)
         self.generator = torch.Generator().manual_seed(seed)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = tensordict.get(self.in_keys[0])
         noise = torch.randn(*observation.shape[:-1], self.module.action_dim, generator=self.generator)
-        action = self.module(observation, noise.to(observation.device))
-        tensordict.set(self.out_keys[0], denormalize_actions(action, self.low.to(action.device), self.high.to(action.device)))
+        tensordict.set(self.out_keys[0], self.module(observation, noise.to(observation.device)))
         return tensordict
+
+
+def action_scaling(low, high) -> ActionScaling:
+    """torchrl's ``ActionScaling`` from the dataset's action bounds: the policy acts in [-1, 1], the
+    environment receives ``low + (a + 1) (high - low) / 2`` (the inverse of the data's mapping)."""
+    low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+    return ActionScaling(loc=(high + low) / 2, scale=(high - low) / 2)
 
 
 class SuccessInfo(gymnasium.Wrapper):
@@ -65,7 +70,7 @@ class SuccessInfo(gymnasium.Wrapper):
 
 def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
     """The dataset's evaluation environment as a TorchRL env with float32
-    observations, and its episode step limit."""
+    observations and actions in [-1, 1] (:func:`action_scaling`), and its episode step limit."""
     gym_env = dataset.make_env()
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
     if dataset.kind == "ogbench":
@@ -73,7 +78,7 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
     env = GymWrapper(gym_env, device="cpu")
     if dataset.kind == "ogbench":
         env.set_info_dict_reader(default_info_dict_reader(["success"]))
-    env = TransformedEnv(env, DoubleToFloat())
+    env = TransformedEnv(env, Compose(DoubleToFloat(), action_scaling(dataset.action_low, dataset.action_high)))
     if seed is not None:
         env.set_seed(seed)
     return env, max_steps or 1000
@@ -101,7 +106,7 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
     _, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
     return Evaluator(
         lambda: make_torchrl_env(dataset, seed=seed)[0],
-        policy_factory=lambda env: EvalPolicy(actor_network, dataset.action_low, dataset.action_high, seed=seed),
+        policy_factory=lambda env: EvalPolicy(actor_network, seed=seed),
         num_trajectories=episodes,
         max_steps=max_steps,
         metrics_fn=_success,

@@ -83,6 +83,7 @@ class JacobianRegularizer(nn.Module):
         time: str = "uniform",
         batch_fraction: float = 1.0,
         per_coordinate: bool = True,
+        warmup_steps: int = 0,
     ) -> None:
         super().__init__()
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
@@ -111,6 +112,12 @@ class JacobianRegularizer(nn.Module):
             )
         if not isinstance(per_coordinate, bool):
             raise ValueError(f"JacobianRegularizer: per_coordinate must be True or False, got {per_coordinate!r}")
+        if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
+            raise ValueError(f"JacobianRegularizer: warmup_steps must be an integer >= 0, got {warmup_steps!r}")
+        self.warmup_steps = warmup_steps
+        # lambda's share during the warm-up: a tensor, so changing it recompiles nothing; not
+        # saved, since it follows from the step (set_progress), so old checkpoints still load
+        self.register_buffer("schedule", torch.ones(()), persistent=False)
         self.per_coordinate = per_coordinate
         self.batch_fraction = float(batch_fraction)
         self.weight = float(weight)
@@ -172,9 +179,17 @@ class JacobianRegularizer(nn.Module):
         """Per-sample estimate ``[B]`` of ``||d fn / d x||_F^2`` (or ``(tr J)^2``)."""
         return self.value_and_penalty(fn, x)[1]
 
-    def loss_weight(self, action_dim: int) -> float:
-        """The factor on the mean penalty in the loss: ``lambda``, or ``lambda / d``."""
-        return self.weight / action_dim if self.per_coordinate else self.weight
+    def loss_weight(self, action_dim: int) -> float | torch.Tensor:
+        """The factor on the mean penalty in the loss: ``lambda``, or ``lambda / d``
+        (times the warm-up's share of it while ``warmup_steps`` last)."""
+        weight = self.weight / action_dim if self.per_coordinate else self.weight
+        return weight * self.schedule if self.warmup_steps else weight
+
+    def set_progress(self, step: int) -> None:
+        """Before update ``step + 1``: lambda ramps linearly from 0 at step 0 to its value at
+        ``warmup_steps`` (a named option; the paper's lambda is constant, ``warmup_steps=0``)."""
+        if self.warmup_steps:
+            self.schedule.fill_(min(1.0, step / self.warmup_steps))
 
     def subbatch_size(self, rows: int) -> int:
         """How many of ``rows`` samples the penalty is estimated on (``batch_fraction``)."""
@@ -193,6 +208,7 @@ class JacobianRegularizer(nn.Module):
             f"weight={self.weight}, num_probes={self.num_probes}, estimator={self.estimator!r}, "
             f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}, "
             f"batch_fraction={self.batch_fraction}, per_coordinate={self.per_coordinate}"
+            + (f", warmup_steps={self.warmup_steps}" if self.warmup_steps else "")
         )
 
 

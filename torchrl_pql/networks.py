@@ -8,13 +8,12 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
+from torchrl.modules import MLP, FlowMatchingPolicy, OneStepPolicy
 
 PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
 # "gelu" is the exact (erf) GELU; "gelu_tanh" its tanh approximation, flax's default and
 # so FQL's exact function. They differ by at most 4.7e-4, but PyTorch's CPU kernel for the
-# tanh form is 1.9x slower (forward and backward; 3.4x forward only), which cost PQL's update
-# 4-19% of its steps/s on this project's CPU machine (the "tanh GELU" rows of
+# tanh form is slower (the "tanh GELU" rows of `python benchmarks/speed.py`, in
 # benchmarks/results/speed-*-jax.md).
 ACTIVATIONS = {"gelu": nn.GELU, "gelu_tanh": functools.partial(nn.GELU, approximate="tanh")}
 
@@ -44,11 +43,32 @@ def mlp(
             layers.append(nn.LayerNorm(size, eps=1e-6))
         width = size
     layers.append(nn.Linear(width, out_features))
-    for layer in layers:
+    return _glorot(nn.Sequential(*layers))
+
+
+def _glorot(network: nn.Module) -> nn.Module:
+    for layer in network.modules():
         if isinstance(layer, nn.Linear):
             nn.init.xavier_uniform_(layer.weight)
             nn.init.zeros_(layer.bias)
-    return nn.Sequential(*layers)
+    return network
+
+
+def policy_mlp(in_features: int, out_features: int, hidden_sizes: Sequence[int], *, layer_norm: bool = False,
+               activation: str = "gelu") -> nn.Sequential:
+    """The flow's and the one-step actor's network: torchrl's ``MLP`` with FQL's Glorot init.
+
+    torchrl's MLP puts a norm layer before the activation and FQL after it, so with
+    ``layer_norm`` (FQL's ``actor_layer_norm``) this is :func:`mlp` instead; the
+    critics are always :func:`mlp` for that reason. Both build the same layers in
+    the same order, so a seed gives the same weights either way.
+    """
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    if layer_norm:
+        return mlp(in_features, out_features, hidden_sizes, layer_norm=True, activation=activation)
+    return _glorot(MLP(in_features, out_features, num_cells=list(hidden_sizes), activation_class=nn.GELU,
+                       activation_kwargs={"approximate": "tanh" if activation == "gelu_tanh" else "none"}))
 
 
 class ConcatMLP(nn.Module):
@@ -93,14 +113,14 @@ def make_pql_networks(
         raise ValueError(f"observation_dim and action_dim must be >= 1, got {observation_dim}, {action_dim}")
     critic_hidden_sizes = hidden_sizes if critic_hidden_sizes is None else critic_hidden_sizes
     flow_policy = FlowMatchingPolicy(
-        mlp(observation_dim + action_dim + 1, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
+        policy_mlp(observation_dim + action_dim + 1, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
         action_dim,
         num_flow_steps,
         in_keys=[observation_key],
         out_keys=[action_key],
     )
     actor_network = OneStepPolicy(
-        mlp(observation_dim + action_dim, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
+        policy_mlp(observation_dim + action_dim, action_dim, hidden_sizes, layer_norm=actor_layer_norm, activation=activation),
         action_dim,
         in_keys=[observation_key],
         out_keys=[action_key],

@@ -145,6 +145,10 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> FQLT
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
         evaluation.register(trainer)
+    regularizer = loss.jacobian_regularizer
+    if regularizer is not None and regularizer.warmup_steps:  # lambda follows the step, also after a resume
+        trainer.register_op("setup", lambda: regularizer.set_progress(trainer.completed_steps))
+        trainer.register_op("post_optim", lambda: regularizer.set_progress(trainer.completed_steps))
     if cfg.trainer.compile:
         trainer.register_op("setup", lambda: _warm_up_compiled(trainer, log))
     checkpoint = trainer.checkpoint  # the trainer registers its components (RNG included) on it
@@ -230,4 +234,68 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
     return metrics
 
 
-__all__ = ["make_trainer", "train", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals"]
+
+
+# ----------------------------------------------------------------------------- runs by name
+
+
+def configure(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True,
+              data_dir=None) -> tuple[PQLConfig, OfflineDataset]:
+    """A run's configuration as ``torchrl-pql train`` builds it, and its loaded dataset.
+
+    In order: the config's defaults, the dataset's per-task preset
+    (``torchrl_pql.presets``, unless ``preset=False``), ``values`` (dotted keys) and
+    ``overrides`` (``"key=value"`` strings), so what the caller names wins.
+    """
+    from torchrl_pql.config import apply
+    from torchrl_pql.data.datasets import default_data_dir, load_dataset
+    from torchrl_pql.presets import task_preset
+
+    values, overrides = dict(values or {}), list(overrides)
+    requested = apply(apply(PQLConfig(), values), overrides)  # before the preset: data_dir and task
+    data_dir = pathlib.Path(data_dir or requested.data.data_dir or default_data_dir()).expanduser()
+    loaded = load_dataset(dataset, data_dir=data_dir, task=requested.data.task)
+    merged = {**(task_preset(loaded.name) if preset else {}), **values, "data.dataset": dataset}
+    return apply(apply(PQLConfig(), merged), overrides), loaded
+
+
+def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:
+    """A run directory's config, dataset and loss with its newest readable (or best-evaluated)
+    checkpoint loaded, and that checkpoint's path."""
+    import sys
+
+    from torchrl_pql.config import from_dict
+    from torchrl_pql.data.datasets import default_data_dir, load_dataset
+
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    cfg = from_dict(json.loads((run_dir / "config.json").read_text()))
+    data_dir = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
+    dataset = load_dataset(cfg.data.dataset, data_dir=data_dir, task=cfg.data.task)
+    loss = build_loss(cfg, dataset)
+    rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
+    checkpoint = Checkpoint(loss_module=loss)
+    if best:
+        path = rotation.best()
+        if path is None:
+            raise FileNotFoundError(f"{run_dir} has no evaluated checkpoint (best needs one)")
+        checkpoint.load(path, components=["loss_module"])
+    else:
+        path = restore_latest(checkpoint, rotation, log=lambda m: print(m, file=sys.stderr))
+    if path is None:
+        raise FileNotFoundError(f"{run_dir} has no readable checkpoint")
+    return cfg, dataset, loss, path
+
+
+def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None) -> dict:
+    """Evaluates a run directory's newest readable (or best-evaluated) checkpoint on the
+    dataset's environment; returns the checkpoint's name and step with the scores."""
+    from torchrl_pql.evaluate import evaluate
+
+    _, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
+    result = evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed)
+    return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
+
+
+__all__ = ["make_trainer", "train", "configure", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals"]

@@ -1,0 +1,169 @@
+"""Sweeps through submitit (debug and local executors) and their aggregation with rliable."""
+import json
+
+import numpy as np
+import pytest
+
+from torchrl_pql import study
+from torchrl_pql.cli import main
+from torchrl_pql.sweep import Run, Sweep, SweepJob, make_runs, parse_grid, submit
+
+TINY = ("networks.hidden_sizes=[16]", "data.batch_size=32", "logger.interval=2", "trainer.threads=1")
+
+
+@pytest.fixture(scope="module")
+def cube(tmp_path_factory):
+    """A 2-episode cube-single play dataset (OGBench's procedure), by path."""
+    from torchrl_pql.data.generate import generate_dataset
+
+    return str(generate_dataset("cube-single", tmp_path_factory.mktemp("sweep-data"), episodes=2, seed=0, workers=1, progress=False))
+
+
+def test_grid_names_and_order():
+    runs = make_runs(["ogbench:a", "ogbench:b"], ["pql", "fql+optim.lr=1e-3"], [0, 1], parse_grid(["trainer.steps=10,20"]))
+    assert len(runs) == 2 * 2 * 2 * 2
+    assert runs[0] == Run("ogbench:a", "pql+trainer.steps=10", 0)
+    assert [r.seed for r in runs[:8]] == [0] * 8  # seeds outermost: a partial sweep has every method's first seed
+    assert runs[1].name == "fql_optim.lr=1e-3_trainer.steps=10-seed0" and runs[0].group == "ogbench-a"
+    assert Run("/data/ogbench/x-v0.npz", "pql", 0).group == "x-v0.npz"  # no machine path in names
+
+
+@pytest.mark.parametrize("axis", ["trainer.steps", "trainer.steps=", "=1,2", "trainer.steps=1,,2"])
+def test_bad_grid_axis_is_named(axis):
+    with pytest.raises(ValueError, match="grid axis"):
+        parse_grid([axis])
+
+
+def test_a_run_named_twice_is_refused():
+    with pytest.raises(ValueError, match="same run twice"):
+        make_runs(["ogbench:a"], ["pql", "pql"], [0])
+
+
+def test_unknown_cluster_is_named(tmp_path):
+    with pytest.raises(ValueError, match="cluster 'ray'"):
+        submit([Run("ogbench:a", "pql", 0)], Sweep(tmp_path), cluster="ray")
+
+
+def test_requeue_resubmits_the_same_runs(tmp_path):
+    """What submitit calls on a SLURM preemption or time-out: the same job, same arguments."""
+    runs, sweep = [Run("ogbench:a", "pql", 0)], Sweep(tmp_path)
+    delayed = SweepJob().checkpoint(runs, sweep)
+    assert isinstance(delayed.function, SweepJob) and delayed.args == (runs, sweep)
+
+
+@pytest.mark.slow
+def test_debug_sweep_trains_evaluates_and_reads_finished_runs(cube, tmp_path):
+    sweep = Sweep(tmp_path / "sweep", base=(*TINY, "trainer.steps=4", "eval.interval=2", "eval.episodes=1"), final_episodes=1)
+    runs = make_runs([cube], ["pql"], [0], parse_grid(["optim.lr=1e-3,3e-4"]))
+    jobs = submit(runs, sweep, cluster="debug")
+    assert len(jobs) == 1
+    files = jobs[0].result()
+    assert len(files) == 2
+    result = json.loads(open(files[0]).read())
+    assert [r["step"] for r in result["eval"]] == [2, 4] and result["final"]["step"] == 4
+    assert result["variant"] == "pql" and result["overrides"] == ["optim.lr=1e-3"]
+    assert result["dataset"] == "$TORCHRL_PQL_DATA/ogbench/cube-single-play-2ep-v0.npz"
+    config = json.loads((sweep.run_dir(runs[0]) / "config.json").read_text())
+    assert config["optim"]["lr"] == 1e-3 and config["loss"]["alpha"] == 300.0  # the grid value over the cube preset
+    assert submit(runs, sweep, cluster="debug") == []  # finished runs are read, not rerun
+
+
+@pytest.mark.slow
+def test_local_job_killed_mid_run_resumes_from_its_checkpoint_when_resubmitted(cube, tmp_path):
+    import time
+
+    sweep = Sweep(tmp_path / "sweep", base=(*TINY, "trainer.steps=1500", "eval.episodes=0", "trainer.checkpoint_interval=20"))
+    runs = make_runs([cube], ["pql"], [0])
+    [job] = submit(runs, sweep, cluster="local")
+    checkpoints = sweep.run_dir(runs[0]) / "checkpoints"
+    deadline = time.time() + 300
+    while not list(checkpoints.glob("checkpoint-*")) and time.time() < deadline:
+        time.sleep(0.2)
+    job.cancel()  # SIGINT, then SIGKILL: the run stops part-way
+    with pytest.raises(Exception):
+        job.result()
+    assert not sweep.result_file(runs[0]).exists()
+    [again] = submit(runs, sweep, cluster="local")
+    again.result()
+    log = open(again.paths.stdout).read()
+    resumed_at = int(log.split("at step ")[1].split()[0])
+    assert "resumed" in log and 0 < resumed_at < 1500
+    metrics = json.loads((sweep.run_dir(runs[0]) / "metrics.json").read_text())
+    assert [r["step"] for r in metrics["train"]][-1] == 1500
+    assert sweep.result_file(runs[0]).exists()
+
+
+@pytest.mark.slow
+def test_sweep_command_local(cube, tmp_path, capsys):
+    argv = ["sweep", cube, *TINY, "trainer.steps=4", "eval.interval=4", "eval.episodes=1", "--variants", "pql",
+            "--seeds", "0", "1", "--final-episodes", "0", "--cluster", "local", "--parallel", "2", "--sweep-dir", str(tmp_path)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "2 runs: 0 finished, 2 submitted as 2 local job(s)" in out and "IQM [95% CI]" in out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["per_task"]["cube-single-play-2ep-v0.npz"]["pql"]["seeds"] == [0, 1]
+    assert (tmp_path / "summary.png").stat().st_size > 1000 and (tmp_path / "summary-table.png").exists()
+    assert main(argv) == 0 and "2 runs: 2 finished, 0 submitted" in capsys.readouterr().out
+
+
+def _write_results(sweep, table):
+    """Result files as train_run writes them, from {(task, spec): [final success per seed]}."""
+    runs = []
+    for (task, spec), values in table.items():
+        for seed, value in enumerate(values):
+            run = Run(f"ogbench:{task}", spec, seed)
+            path = sweep.result_file(run)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            curve = [{"step": 10, "success": value / 2}, {"step": 20, "success": value}]
+            variant, *overrides = spec.split("+")
+            path.write_text(json.dumps({"variant": variant, "overrides": overrides, "seed": seed, "dataset": run.dataset, "eval": curve, "final": {"step": 20, "success": value}, "steps_per_s_median": 50.0}))
+            runs.append(run)
+    return runs
+
+
+def test_aggregation_per_task_and_across_tasks(tmp_path):
+    sweep = Sweep(tmp_path)
+    pql = {"t1": [10.0, 20.0, 30.0, 40.0], "t2": [50.0, 60.0, 70.0, 100.0]}
+    fql = {"t1": [0.0, 0.0, 10.0, 10.0], "t2": [20.0, 20.0, 20.0, 20.0]}
+    runs = _write_results(sweep, {**{(t, "pql"): v for t, v in pql.items()}, **{(t, "fql"): v for t, v in fql.items()}})
+    result = study.aggregate(study.collect(sweep, runs), reps=500)
+    cell = result["per_task"]["ogbench-t1"]["pql"]
+    assert cell["mean"] == 25.0 and cell["values"] == [10.0, 20.0, 30.0, 40.0] and cell["std"] == pytest.approx(12.9099, abs=1e-3)
+    scores = np.array([pql["t1"], pql["t2"]]).T.ravel()
+    q1, q3 = np.percentile(scores, [25, 75])
+    iqm = scores[(scores >= q1) & (scores <= q3)].mean()  # the middle half of the 8 runs
+    across = result["across_tasks"]["pql"]
+    assert across["iqm"] == pytest.approx(iqm) and across["iqm_ci"][0] <= iqm <= across["iqm_ci"][1]
+    assert across["mean"] == pytest.approx(scores.mean())
+    assert across["profile"]["fraction"][0] == 1.0  # every run scores above 0
+    assert across["curve"]["step"] == [10, 20] and across["curve"]["iqm"][1] == pytest.approx(iqm)
+    assert result["across_tasks"]["fql"]["iqm"] < across["iqm"]
+    md = study.to_markdown(result)
+    assert "| ogbench-t1 | 25.0 ± 12.9 (10, 20, 30, 40) | 5.0 ± 5.8 (0, 0, 10, 10) |" in md
+    paths = study.write(result, tmp_path / "out" / "table")
+    assert [p.name for p in paths] == ["table.json", "table.md", "table.png", "table-table.png"]
+
+
+def test_aggregation_uses_the_seeds_every_task_finished(tmp_path):
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "pql"): [10.0, 20.0, 30.0], ("t2", "pql"): [40.0]})
+    result = study.aggregate(study.collect(sweep, runs), reps=100)
+    assert result["per_task"]["ogbench-t1"]["pql"]["seeds"] == [0, 1, 2]
+    assert result["across_tasks"]["pql"]["seeds"] == [0]
+
+
+def test_an_evaluation_without_a_score_is_named():
+    with pytest.raises(KeyError, match="step 7 has neither"):
+        study.score({"step": 7, "return": 1.0})
+
+
+def test_collecting_a_results_folder_finds_every_run(tmp_path):
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "fql"): [1.0, 2.0], ("t1", "pql+loss.jacobian_regularizer.weight=0.003"): [3.0],
+                                  ("t2", "pql"): [4.0]})
+    found = study.collect_dir(sweep.results_dir)
+    assert found == study.collect(sweep, runs)
+    assert list(found["ogbench-t1"]) == ["pql+loss.jacobian_regularizer.weight=0.003", "fql"]  # PQL's variants first
+    (sweep.results_dir / "ogbench-t2" / "pql-seed0.json").rename(sweep.results_dir / "ogbench-t2" / "fql-seed0.json")
+    with pytest.raises(ValueError, match="holds the result of ogbench-t2/pql-seed0"):
+        study.collect_dir(sweep.results_dir)

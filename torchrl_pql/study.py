@@ -1,0 +1,260 @@
+"""Aggregates a sweep's finished runs the way the field reports them.
+
+Per task and variant: the mean and std over seeds and every seed's value (the
+paper's Tables 3 and 6). Across tasks: the interquartile mean (IQM) with
+stratified-bootstrap 95% confidence intervals, performance profiles, and IQM
+curves over training with their confidence bands, all from ``rliable``. Scores are
+success rates (or D4RL-normalised returns) in percent; rliable sees them as
+fractions.
+
+Only the tables' shapes are ours: what rliable does not do is read our result
+files and lay out the paper's table.
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+import statistics
+
+import numpy as np
+
+from torchrl_pql.sweep import Run, Sweep
+
+NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
+
+
+def method_name(spec: str) -> str:
+    variant, *overrides = spec.split("+")
+    return " ".join([NAMES.get(variant, variant), *overrides])
+
+
+def score(row: dict) -> float:
+    """An evaluation's score: its success rate (%) where the task has one, else its D4RL-normalised return."""
+    for key in ("success", "normalized_score"):
+        if row.get(key) is not None:
+            return row[key]
+    raise KeyError(f"evaluation at step {row.get('step')} has neither 'success' nor 'normalized_score'")
+
+
+def final_score(result: dict) -> float:
+    """The final evaluation's score (the last training evaluation where there was no final one)."""
+    return score(result["final"] if result.get("final") else result["eval"][-1])
+
+
+def collect(sweep: Sweep, runs: list[Run]) -> dict:
+    """``{task: {spec: {"seeds", "final", "curves", "steps_per_s"}}}`` of the runs that have a result."""
+    table: dict = {}
+    for run in runs:
+        result = sweep.result(run)
+        if result is None:
+            continue
+        row = table.setdefault(run.group, {}).setdefault(run.spec, {"seeds": [], "final": [], "curves": [], "steps_per_s": []})
+        row["seeds"].append(run.seed)
+        row["final"].append(final_score(result))
+        row["curves"].append([[r["step"], score(r)] for r in result["eval"]])
+        row["steps_per_s"].append(result["steps_per_s_median"])
+    return table
+
+
+def collect_dir(results_dir) -> dict:
+    """:func:`collect` over every result file under ``results_dir/<dataset>/``, whatever sweep wrote it."""
+    results_dir = pathlib.Path(results_dir)
+    runs = []
+    for path in sorted(results_dir.glob("*/*.json")):
+        result = json.loads(path.read_text())
+        spec = "+".join([result["variant"], *result.get("overrides", [])])
+        run = Run(result["dataset"], spec, result["seed"])
+        if run.group != path.parent.name or run.name != path.stem:
+            raise ValueError(f"{path} holds the result of {run.group}/{run.name}")
+        runs.append(run)
+    order = {spec: i for i, spec in enumerate(NAMES)}  # PQL's variants first, in the paper's order
+    runs.sort(key=lambda r: (order.get(r.spec.split("+")[0], len(order)), r.spec, r.seed))
+    return collect(Sweep(results_dir.parent, results_dir), runs)
+
+
+def _matrix(table: dict, spec: str, tasks: list[str], key=lambda row, i: row["final"][i]):
+    """(runs x tasks) for the seeds that every task has finished, as fractions; None if none."""
+    rows = [table[t].get(spec) for t in tasks]
+    if any(r is None for r in rows):
+        return None, []
+    seeds = sorted(set.intersection(*(set(r["seeds"]) for r in rows)))
+    if not seeds:
+        return None, []
+    return np.array([[key(r, r["seeds"].index(s)) / 100.0 for r in rows] for s in seeds]), seeds
+
+
+def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
+    """The per-task table plus rliable's across-task IQM, mean, performance profile and IQM curves."""
+    import warnings
+
+    from rliable import library as rly
+    from rliable import metrics
+
+    # rliable 1.2 hands arch a RandomState, which arch 7 deprecates; the draws are the same
+    warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+
+    tasks = sorted(table)
+    specs = list(dict.fromkeys(spec for t in tasks for spec in table[t]))
+    per_task = {
+        task: {
+            spec: {"mean": statistics.mean(row["final"]), "std": statistics.stdev(row["final"]) if len(row["final"]) > 1 else 0.0,
+                   "seeds": row["seeds"], "values": row["final"], "steps_per_s_median": statistics.median(row["steps_per_s"])}
+            for spec, row in table[task].items()
+        }
+        for task in tasks
+    }
+    finals, seeds_used = {}, {}
+    for spec in specs:
+        matrix, seeds = _matrix(table, spec, tasks)
+        if matrix is not None:
+            finals[spec], seeds_used[spec] = matrix, seeds
+    rng = np.random.RandomState(seed)
+    across: dict = {}
+    if finals:
+        iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
+        points, intervals = rly.get_interval_estimates(finals, iqm_mean, reps=reps, random_state=rng)
+        taus = np.linspace(0.0, 1.0, 21)
+        profiles, profile_cis = rly.create_performance_profile(finals, taus, reps=reps)
+        for spec in finals:
+            across[spec] = {
+                "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
+                "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
+                "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(),
+                            "ci": profile_cis[spec].tolist()},
+            }
+        for spec in finals:
+            curves = [table[t][spec]["curves"] for t in tasks]
+            steps = [s for s, _ in curves[0][0]]
+            if any(len(c) != len(steps) for task_curves in curves for c in task_curves):
+                continue  # runs evaluated at different steps: no common curve
+            per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
+            p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
+            across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
+                                     "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
+    return {"tasks": tasks, "methods": specs, "per_task": per_task, "across_tasks": across,
+            "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}
+
+
+def to_markdown(result: dict, title: str = "Learning quality") -> str:
+    """The paper's Table 3/6 form: tasks x methods, mean ± std over seeds, each seed's value, then the aggregates."""
+    methods = result["methods"]
+    lines = [f"# {title}", ""]
+    for key in ("budget", "machine", "command"):
+        if key in result:
+            value = result[key]
+            lines.append(f"- {key}: " + (", ".join(f"{k} {v}" for k, v in value.items()) if isinstance(value, dict) else f"`{value}`"))
+    lines += ["", "| task | " + " | ".join(method_name(m) for m in methods) + " |", "|---|" + "---:|" * len(methods)]
+    for task in result["tasks"]:
+        cells = []
+        for m in methods:
+            row = result["per_task"][task].get(m)
+            cells.append("–" if row is None else f"{row['mean']:.1f} ± {row['std']:.1f} ({', '.join(f'{v:.0f}' for v in row['values'])})")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    across = result["across_tasks"]
+    if across:
+        lines.append("| **IQM [95% CI]** | " + " | ".join(
+            f"{across[m]['iqm']:.1f} [{across[m]['iqm_ci'][0]:.1f}, {across[m]['iqm_ci'][1]:.1f}]" if m in across else "–"
+            for m in methods) + " |")
+        lines.append("| mean [95% CI] | " + " | ".join(
+            f"{across[m]['mean']:.1f} [{across[m]['mean_ci'][0]:.1f}, {across[m]['mean_ci'][1]:.1f}]" if m in across else "–"
+            for m in methods) + " |")
+        lines.append("| seeds | " + " | ".join(str(len(across[m]["seeds"])) if m in across else "–" for m in methods) + " |")
+    lines += ["", f"Cells: final success (%), mean ± std over seeds (each seed's value). {result['note']}."]
+    curves = {m: a["curve"] for m, a in across.items() if "curve" in a}
+    if curves:
+        steps = next(iter(curves.values()))["step"]
+        lines += ["", "IQM success (%) across tasks at each evaluation [95% CI]:", "",
+                  "| method | " + " | ".join(f"{s:,}" for s in steps) + " |", "|---|" + "---:|" * len(steps)]
+        for m, c in curves.items():
+            lines.append(f"| {method_name(m)} | " + " | ".join(f"{v:.0f} [{lo:.0f}, {hi:.0f}]" for v, (lo, hi) in zip(c["iqm"], c["ci"])) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
+    """Three panels: IQM and mean with CIs, performance profiles, IQM curves with bands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    across = result["across_tasks"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for k, m in enumerate(across):
+        a, color = across[m], f"C{k}"
+        for j, key in enumerate(("iqm", "mean")):
+            lo, hi = a[f"{key}_ci"]
+            axes[0].errorbar(a[key], k + 0.2 * j, xerr=[[a[key] - lo], [hi - a[key]]], fmt="o" if j == 0 else "s",
+                             color=color, capsize=3, label=None)
+        prof = a["profile"]
+        axes[1].plot(prof["tau"], prof["fraction"], color=color, label=method_name(m))
+        axes[1].fill_between(prof["tau"], prof["ci"][0], prof["ci"][1], color=color, alpha=0.15)
+        if "curve" in a:
+            c = a["curve"]
+            axes[2].plot(c["step"], c["iqm"], marker="o", color=color, label=method_name(m))
+            axes[2].fill_between(c["step"], [lo for lo, _ in c["ci"]], [hi for _, hi in c["ci"]], color=color, alpha=0.15)
+    axes[0].set_yticks(range(len(across)), [method_name(m) for m in across], fontsize=8)
+    axes[0].set_xlabel("success (%): IQM (o) and mean (s), 95% CI")
+    axes[1].set_xlabel("success threshold τ (%)")
+    axes[1].set_ylabel("fraction of runs > τ")
+    axes[1].legend(fontsize=7)
+    axes[2].set_xlabel("gradient steps")
+    axes[2].set_ylabel("IQM success (%)")
+    fig.suptitle(title or ", ".join(result["tasks"]), fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_table(result: dict, path: pathlib.Path) -> pathlib.Path:
+    """The Markdown table as an image (for slides and issues)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [line.strip("|").split("|") for line in to_markdown(result).splitlines() if line.startswith("| ") and "IQM success" not in line]
+    n_methods = len(result["methods"])
+    rows = [[c.strip().replace("**", "") for c in r] for r in rows if len(r) == n_methods + 1]
+    header, body = rows[0], rows[1:]
+    fig, ax = plt.subplots(figsize=(2.2 + 2.6 * n_methods, 0.45 * (len(body) + 2)))
+    ax.axis("off")
+    table = ax.table(cellText=body, colLabels=header, loc="center", cellLoc="center")
+    table.auto_set_font_size(False)
+    table.set_fontsize(7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def write(result: dict, prefix: pathlib.Path, title: str = "Learning quality") -> list[pathlib.Path]:
+    """``<prefix>.json``, ``.md``, ``.png`` (aggregates) and ``-table.png``."""
+    prefix = pathlib.Path(prefix)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    paths = [prefix.with_suffix(".json"), prefix.with_suffix(".md")]
+    paths[0].write_text(json.dumps(result, indent=2))
+    paths[1].write_text(to_markdown(result, title))
+    if result["across_tasks"]:
+        paths.append(plot(result, prefix.with_suffix(".png"), title))
+        paths.append(plot_table(result, prefix.with_name(prefix.name + "-table.png")))
+    return paths
+
+
+def hardware(device: str = "cpu") -> str:
+    """The machine by its properties (CPU model, cores, GPU), for result files."""
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    text = f"{cpu}, {os.cpu_count()} cores"
+    if device.startswith("cuda"):
+        import torch
+
+        text += f", {torch.cuda.get_device_name()}"
+    return text + f", device {device}"

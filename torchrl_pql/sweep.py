@@ -1,0 +1,197 @@
+"""Sweeps (datasets x variants x seeds x a hyperparameter grid) through submitit.
+
+    torchrl-pql sweep ogbench:cube-single-play-singletask-task2-v0 --variants pql fql --seeds 0 1 2 3 \\
+        --grid loss.jacobian_regularizer.weight=0.003,0.015 trainer.steps=40000 --cluster slurm --partition gpu
+
+submitit (``AutoExecutor``) does the scheduling: ``--cluster slurm`` submits one job
+per run as a SLURM array (``--array-parallelism`` at a time), ``local`` runs
+``--parallel`` local processes, ``debug`` runs in this process. Every job is
+``Checkpointable``: on a SLURM preemption or time-out submitit requeues it with the
+same arguments, and since a run always resumes from its newest checkpoint and a
+finished run (its result file exists) is read, not rerun, a requeued job, or the
+same sweep command run again, continues where the runs stopped.
+
+Written here because submitit schedules callables, not configurations: what is ours
+is the grid, the naming of runs, and the compact per-run result (evaluation curve,
+a final evaluation with more episodes) that :mod:`torchrl_pql.study` aggregates.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import pathlib
+import re
+import statistics
+import time
+
+import submitit
+
+CLUSTERS = ("local", "slurm", "debug")
+
+
+def parse_variant(spec: str) -> tuple[str, list[str]]:
+    """``"pql"`` or ``"pql+loss.jacobian_regularizer.weight=0.003"``: a variant and its config overrides."""
+    variant, *overrides = spec.split("+")
+    return variant, overrides
+
+
+def parse_grid(axes: list[str]) -> dict[str, list[str]]:
+    """``["loss.jacobian_regularizer.weight=0.003,0.015", ...]`` -> ``{key: [values]}``."""
+    grid = {}
+    for axis in axes:
+        key, sep, values = axis.partition("=")
+        if not sep or not key or not values or "" in values.split(","):
+            raise ValueError(f"grid axis {axis!r} is not key=value1,value2,...")
+        grid[key] = values.split(",")
+    return grid
+
+
+def dataset_label(dataset: str) -> str:
+    """A dataset file is named relative to the data directory: no machine's path goes into results."""
+    return dataset if ":" in dataset else f"$TORCHRL_PQL_DATA/ogbench/{pathlib.Path(dataset).name}"
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.=_-]+", "-", text).strip("-")
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One training run of a sweep: a dataset, a variant spec (variant plus overrides) and a seed."""
+
+    dataset: str
+    spec: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return re.sub(r"[^A-Za-z0-9.=_-]+", "_", self.spec).replace("+", "_") + f"-seed{self.seed}"
+
+    @property
+    def group(self) -> str:
+        """The folder of the dataset's runs and results."""
+        return slug(dataset_label(self.dataset).replace("$TORCHRL_PQL_DATA/ogbench/", ""))
+
+
+def make_runs(datasets: list[str], variants: list[str], seeds: list[int], grid: dict[str, list[str]] | None = None) -> list[Run]:
+    """Every combination, seeds outermost (so a partly finished sweep has every variant's first seeds)."""
+    grid = grid or {}
+    points = [[f"{k}={v}" for k, v in zip(grid, values)] for values in itertools.product(*grid.values())]
+    runs = [
+        Run(dataset, "+".join([variant, *point]), seed)
+        for seed in seeds for dataset in datasets for point in points for variant in variants
+    ]
+    names = [(r.group, r.name) for r in runs]
+    if len(set(names)) != len(names):
+        raise ValueError("the sweep names the same run twice (repeated variant, seed or grid value)")
+    return runs
+
+
+@dataclasses.dataclass
+class Sweep:
+    """Where a sweep's runs and results live, and what every run shares."""
+
+    sweep_dir: pathlib.Path
+    results_dir: pathlib.Path | None = None  # default: <sweep_dir>/results
+    base: tuple[str, ...] = ()  # key=value overrides for every run
+    final_episodes: int = 0  # a final evaluation with this many episodes (0: the last training evaluation)
+    data_dir: str | None = None
+
+    def __post_init__(self):
+        self.sweep_dir = pathlib.Path(self.sweep_dir)
+        self.results_dir = pathlib.Path(self.results_dir or self.sweep_dir / "results")
+
+    def run_dir(self, run: Run) -> pathlib.Path:
+        return self.sweep_dir / "runs" / run.group / run.name
+
+    def result_file(self, run: Run) -> pathlib.Path:
+        return self.results_dir / run.group / f"{run.name}.json"
+
+    def result(self, run: Run) -> dict | None:
+        path = self.result_file(run)
+        return json.loads(path.read_text()) if path.exists() else None
+
+
+def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
+    """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
+    writes its compact result; a run whose result exists is not touched."""
+    from torchrl_pql.trainer import configure, evaluate_run, train
+
+    result_file = sweep.result_file(run)
+    if result_file.exists():
+        return result_file
+    start = time.time()
+    variant, overrides = parse_variant(run.spec)
+    run_dir = sweep.run_dir(run)
+    fixed = [f"loss.variant={variant}", f"trainer.seed={run.seed}", f"trainer.run_dir={run_dir}", "logger.progress=false"]
+    cfg, dataset = configure(run.dataset, [*sweep.base, *overrides, *fixed], data_dir=sweep.data_dir)
+    if (run_dir / "metrics.json").exists():  # trained; only its result is missing
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    else:
+        metrics = train(cfg, dataset, resume=True, log=log)
+    final = None
+    if sweep.final_episodes:
+        final = evaluate_run(run_dir, episodes=sweep.final_episodes, data_dir=sweep.data_dir)
+        final.pop("checkpoint", None)
+    summary = {
+        "variant": variant, "overrides": overrides, "seed": run.seed, "dataset": dataset_label(run.dataset),
+        "base": list(sweep.base), "eval": metrics["eval"], "final": final,
+        "steps_per_s_median": statistics.median(r["steps_per_s"] for r in metrics["train"]),
+        "wall_s_this_invocation": round(time.time() - start),
+    }
+    result_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = result_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(summary, indent=2))
+    tmp.replace(result_file)  # a reader never sees half a result
+    log(f"{run.group}/{run.name}: done after {summary['wall_s_this_invocation']} s")
+    return result_file
+
+
+class SweepJob(submitit.helpers.Checkpointable):
+    """A submitit job: its runs, one after another. ``Checkpointable``'s requeue resubmits
+    it with the same runs, which then skip what finished and resume what did not."""
+
+    def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
+        from torchrl_pql.config import PQLConfig, apply
+        from torchrl_pql.trainer import flush_denormals
+
+        if apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal:
+            flush_denormals()  # first, so torch's worker threads inherit it
+        return [str(train_run(run, sweep)) for run in runs]
+
+
+def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: int = 1, partition: str | None = None,
+           gpus_per_job: int = 0, cpus_per_job: int | None = None, time_limit_min: int = 24 * 60,
+           array_parallelism: int = 64, slurm_options: dict | None = None) -> list:
+    """Submits the runs without a result; returns submitit jobs (``job.result()`` waits).
+
+    ``slurm``: one job per run, an array of at most ``array_parallelism`` running at once.
+    ``local``: ``parallel`` processes, each training its share of the runs in turn.
+    ``debug``: one job, run in this process when its result is asked for.
+    """
+    if cluster not in CLUSTERS:
+        raise ValueError(f"cluster {cluster!r} is not one of {', '.join(CLUSTERS)}")
+    if parallel < 1:
+        raise ValueError(f"parallel={parallel} must be at least 1")
+    todo = [run for run in runs if not sweep.result_file(run).exists()]
+    if not todo:
+        return []
+    executor = submitit.AutoExecutor(folder=sweep.sweep_dir / "submitit" / "%j", cluster=cluster)
+    params = {"name": "torchrl-pql", "timeout_min": time_limit_min}
+    if cluster == "slurm":
+        params.update(slurm_array_parallelism=array_parallelism, gpus_per_node=gpus_per_job, tasks_per_node=1,
+                      cpus_per_task=cpus_per_job or 2, **({"slurm_partition": partition} if partition else {}),
+                      **({"slurm_additional_parameters": slurm_options} if slurm_options else {}))
+    elif cluster == "local":
+        params.update(gpus_per_node=gpus_per_job)
+    executor.update_parameters(**params)
+    shares = [[run] for run in todo] if cluster == "slurm" else [todo[i::parallel] for i in range(min(parallel, len(todo)))]
+    if cluster == "debug":
+        shares = [todo]
+    return executor.map_array(SweepJob(), shares, [sweep] * len(shares))
+
+
+def threads_per_job(parallel: int) -> int:
+    return max(1, (os.cpu_count() or 1) // parallel)
