@@ -170,12 +170,14 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
 @pytest.mark.parametrize("kind", ["csv", "wandb", "tensorboard"])
 def test_loggers_write_offline(tmp_path, kind, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.delenv("WANDB_MODE", raising=False)
     train(config(tmp_path, steps=4, log_interval=2, logger=kind), synthetic_dataset())
     files = [p for p in tmp_path.rglob("*") if p.is_file()]
     if kind == "csv":
         assert (tmp_path / "logs" / "scalars" / "train" / "loss_pde.csv").read_text().count("\n") == 2
     elif kind == "wandb":
         assert any(p.suffix == ".wandb" for p in files)
+        assert "WANDB_MODE" not in os.environ  # offline by default; the process environment is restored
     else:
         assert any(p.name.startswith("events.out.tfevents") for p in files)
 

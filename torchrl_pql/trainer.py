@@ -80,6 +80,8 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
 
     if cfg.logger.backend == "wandb":
         # Offline unless the user asks for WANDB_MODE=online: runs without a network; sync later.
+        # wandb reads WANDB_MODE (torchrl's offline flag sets "dryrun", which recent wandb does not
+        # take for offline without an API key); train() restores the caller's value after the run.
         offline = os.environ.setdefault("WANDB_MODE", "offline") == "offline"
         return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name, project="torchrl_pql", offline=offline)
     if cfg.logger.backend == "tensorboard":
@@ -199,11 +201,18 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
         log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
             "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
+    import os
+
+    wandb_mode = os.environ.get("WANDB_MODE")
     try:
         return _train(cfg, dataset, run_dir, resume=resume, log=log)
     finally:
         if cfg.trainer.flush_denormal and not flushing:
             torch.set_flush_denormal(False)  # as the caller had it (this thread's setting)
+        if wandb_mode is None:  # as the caller had it (torchrl's offline WandbLogger sets it)
+            os.environ.pop("WANDB_MODE", None)
+        else:
+            os.environ["WANDB_MODE"] = wandb_mode
 
 
 def denormals_flushed() -> bool:
