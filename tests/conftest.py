@@ -15,3 +15,24 @@ def batch():
 def networks():
     torch.manual_seed(0)
     return make_pql_networks(OBS, ACT, hidden_sizes=[32, 32])
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Internet connections fail as they do offline (name lookups and TCP connects);
+    local sockets (multiprocessing) still work. Tests that could reach a hub use it."""
+    import socket
+
+    def refuse(*args, **kwargs):
+        raise OSError("network is unreachable (blocked by the test)")
+
+    real_connect = socket.socket.connect
+
+    def connect(self, address):
+        if self.family in (socket.AF_INET, socket.AF_INET6):
+            refuse()
+        return real_connect(self, address)
+
+    monkeypatch.setattr(socket, "getaddrinfo", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    monkeypatch.setattr(socket.socket, "connect", connect)

@@ -62,3 +62,51 @@ def create_minari_dataset(datasets_path, dataset_id, *, episodes, steps, **creat
             if terminated or truncated:
                 break
     return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random", **create_kwargs)
+
+
+def write_random_ogbench_locomotion(path, env_id, *, episodes, steps, seed=0):
+    """An OGBench-format file of uniform-random episodes on a locomotion environment
+    (e.g. ``antmaze-large-v0``), laid out as OGBench's files are: per row the
+    observation, the action taken from it, ``qpos``/``qvel`` of that state (the
+    step's ``info["prev_qpos"]``), and ``terminals`` at each episode's last row."""
+    import gymnasium
+    import numpy as np
+    import ogbench  # noqa: F401  (registers the environments)
+
+    env = gymnasium.make(env_id, terminate_at_goal=False, max_episode_steps=steps)
+    rng = np.random.default_rng(seed)
+    rows = {k: [] for k in ("observations", "actions", "terminals", "qpos", "qvel")}
+    for episode in range(episodes):
+        ob, _ = env.reset(seed=seed * 1000 + episode)
+        for t in range(steps):
+            action = rng.uniform(-1, 1, size=env.action_space.shape).astype(np.float32)
+            next_ob, _, _, _, info = env.step(action)
+            for key, value in (("observations", ob), ("actions", action), ("terminals", t == steps - 1),
+                               ("qpos", info["prev_qpos"]), ("qvel", info["prev_qvel"])):
+                rows[key].append(value)
+            ob = next_ob
+    env.close()
+    arrays = {k: np.asarray(v, dtype=bool if k == "terminals" else np.float32) for k, v in rows.items()}
+    np.savez_compressed(path, **arrays)
+    return arrays
+
+
+def create_minari_env_dataset(datasets_path, dataset_id, env_id, *, episodes, steps, seed=0):
+    """A Minari dataset of uniform-random episodes on a real environment (Hopper,
+    AdroitHandPen, AntMaze), made with minari.DataCollector in ``datasets_path``."""
+    import os
+
+    import gymnasium as gym
+    import gymnasium_robotics  # noqa: F401  (registers Adroit and AntMaze)
+    import minari
+
+    os.environ["MINARI_DATASETS_PATH"] = str(datasets_path)
+    env = minari.DataCollector(gym.make(env_id, max_episode_steps=steps))
+    env.action_space.seed(seed)
+    for episode in range(episodes):
+        env.reset(seed=seed * 1000 + episode)
+        while True:
+            *_, terminated, truncated, _ = env.step(env.action_space.sample())
+            if terminated or truncated:
+                break
+    return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random")

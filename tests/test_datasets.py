@@ -53,7 +53,7 @@ def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
     assert batch.shape == (64,) and ("next", "terminated") in batch.keys(True)
 
 
-def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path):
+def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path, no_network):
     target = tmp_path / "ogbench" / "cube-single-play-v0.npz"
     target.parent.mkdir()
     target.symlink_to(ogbench_file)
@@ -61,10 +61,10 @@ def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path):
     data = load_dataset("ogbench:cube-single-play-singletask-task1-v0", data_dir=tmp_path)
     assert data.name.endswith("task1-v0")
     assert load_dataset("ogbench:cube-single-play-singletask-v0", data_dir=tmp_path, task=4).name.endswith("task4-v0")
-    with pytest.raises(DatasetError, match="does not exist"):
-        load_dataset("ogbench:puzzle-3x3-play-singletask-v0", data_dir=tmp_path)
-    with pytest.raises(DatasetError, match="not an OGBench manipulation single-task name"):
-        load_dataset("ogbench:cube-single-play-v0", data_dir=tmp_path)
+    # A dataset name (no `singletask`) means its default task.
+    assert load_dataset("ogbench:cube-single-play-v0", data_dir=tmp_path).name == "ogbench:cube-single-play-singletask-task2-v0"
+    with pytest.raises(DatasetError, match="not an official OGBench state-based dataset"):
+        load_dataset("ogbench:cube-single-play-v1", data_dir=tmp_path)
     with pytest.raises(DatasetError, match="unknown dataset"):
         load_dataset("hopper-medium", data_dir=tmp_path)
 
@@ -180,3 +180,137 @@ def test_data_dir_flag_and_environment_variable(monkeypatch, tmp_path):
     monkeypatch.delenv("TORCHRL_PQL_DATA")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert default_data_dir() == tmp_path / "cache" / "torchrl_pql"
+
+
+# ----------------------------------------------------------------------------- OGBench by name
+
+
+@pytest.mark.parametrize(
+    "name,expected",
+    [
+        ("antmaze-large-navigate-singletask-v0", ("antmaze-large-navigate-v0", "antmaze-large-singletask-task1-v0")),
+        ("antmaze-large-navigate-v0", ("antmaze-large-navigate-v0", "antmaze-large-singletask-task1-v0")),
+        ("humanoidmaze-giant-stitch-singletask-task3-v0", ("humanoidmaze-giant-stitch-v0", "humanoidmaze-giant-singletask-task3-v0")),
+        ("antsoccer-arena-navigate-singletask-v0", ("antsoccer-arena-navigate-v0", "antsoccer-arena-singletask-task4-v0")),
+        ("antmaze-teleport-explore-singletask-task5-v0", ("antmaze-teleport-explore-v0", "antmaze-teleport-singletask-task5-v0")),
+        ("cube-quadruple-noisy-singletask-v0", ("cube-quadruple-noisy-v0", "cube-quadruple-singletask-task2-v0")),
+        ("puzzle-4x6-play-singletask-v0", ("puzzle-4x6-play-v0", "puzzle-4x6-singletask-task2-v0")),
+    ],
+)
+def test_ogbench_names_resolve_like_ogbench(name, expected):
+    from torchrl_pql.data.datasets import parse_ogbench_name
+
+    parsed = parse_ogbench_name(name)
+    assert (parsed.dataset, parsed.env_id) == expected
+
+
+@pytest.mark.parametrize(
+    "name,match",
+    [
+        ("antmaze-giant-explore-singletask-v0", "OGBench has no 'explore' dataset of antmaze-giant"),
+        ("visual-cube-single-play-singletask-v0", "not an official OGBench state-based dataset"),
+        ("cube-single-play-singletask-task6-v0", "task must be 1 to 5, got 6"),
+        ("hopper-medium-v2", "not an official OGBench state-based dataset"),
+    ],
+)
+def test_bad_ogbench_names_are_one_line(name, match):
+    from torchrl_pql.data.datasets import parse_ogbench_name
+
+    with pytest.raises(DatasetError, match=match) as info:
+        parse_ogbench_name(name)
+    assert "\n" not in str(info.value)
+
+
+def test_default_tasks_are_ogbench_s():
+    """Our table of default tasks agrees with OGBench's environments (reward_task_id=0)."""
+    import ogbench
+
+    from torchrl_pql.data.datasets import DEFAULT_TASKS, OGBENCH_DATASETS
+
+    assert set(DEFAULT_TASKS) == set(OGBENCH_DATASETS)
+    for env_name in ("antmaze-large", "humanoidmaze-medium", "antsoccer-arena", "cube-triple", "scene", "puzzle-3x3", "puzzle-4x5"):
+        env = ogbench.make_env_and_datasets(f"{env_name}-{OGBENCH_DATASETS[env_name][0]}-singletask-v0", env_only=True)
+        env.reset(seed=0)
+        assert env.unwrapped.cur_task_id == DEFAULT_TASKS[env_name], env_name
+        env.close()
+
+
+def test_ogbench_download_offline_is_one_line(tmp_path, no_network):
+    with pytest.raises(DatasetError) as info:
+        load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "antmaze-large-navigate-v0.npz is missing" in message
+    assert "https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0.npz" in message
+    assert f"saved as {tmp_path / 'ogbench' / 'antmaze-large-navigate-v0.npz'}" in message
+    assert "torchrl-pql generate" not in message  # locomotion data cannot be regenerated
+    with pytest.raises(DatasetError, match=f"or make it here with `torchrl-pql generate cube-double --data-dir {tmp_path}`"):
+        load_dataset("ogbench:cube-double-play-singletask-task3-v0", data_dir=tmp_path)
+    assert not list((tmp_path / "ogbench").glob("*.tmp"))  # no partial download left behind
+
+
+@pytest.fixture(scope="session")
+def antmaze_files(tmp_path_factory):
+    """Random-action antmaze-large episodes in OGBench format under the official name;
+    one state of the training file is moved onto task 1's goal."""
+    import ogbench
+
+    from helpers import write_random_ogbench_locomotion
+
+    root = tmp_path_factory.mktemp("antmaze")
+    train = write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0.npz", "antmaze-large-v0", episodes=2, steps=60)
+    write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0-val.npz", "antmaze-large-v0", episodes=1, steps=60, seed=1)
+    env = ogbench.make_env_and_datasets("antmaze-large-navigate-singletask-task1-v0", env_only=True)
+    env.reset(seed=0)
+    train["qpos"][10, :2] = env.unwrapped.cur_goal_xy
+    np.savez_compressed(root / "antmaze-large-navigate-v0.npz", **train)
+    return root, train
+
+
+def test_ogbench_download_uses_ogbench_s_downloader(antmaze_files, tmp_path, monkeypatch):
+    """Without a network: OGBench's downloader, given our files as the server's answer,
+    saves them under the data directory and they load by name."""
+    import io
+    import urllib.request
+
+    root, _ = antmaze_files
+    asked = []
+
+    def fake_urlopen(url, *args, **kwargs):
+        asked.append(url)
+        response = io.BytesIO((root / url.rsplit("/", 1)[1]).read_bytes())
+        response.length = len(response.getvalue())
+        return response
+
+    monkeypatch.setattr(urllib.request, "urlopen", fake_urlopen)
+    data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    assert asked == [f"https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0{s}.npz" for s in ("", "-val")]
+    assert (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").exists()
+    assert data.name == "ogbench:antmaze-large-navigate-singletask-task1-v0" and data.data.shape[0] == 2 * 59
+    load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)  # cached: no second download
+    assert len(asked) == 2
+
+
+def test_antmaze_by_name_relabels_like_ogbench(antmaze_files, tmp_path, no_network):
+    import shutil
+
+    root, train = antmaze_files
+    shutil.copytree(root, tmp_path / "ogbench")
+    data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    td = data.data
+    assert td.shape[0] == 2 * 59 and data.observation_dim == 29 and data.action_dim == 8
+    # Reward and mask of the state before the action (OGBench 1.2): only row 10 is on the goal.
+    reward = td["next", "reward"].squeeze(-1)
+    assert reward[10] == 0 and (reward[torch.arange(len(reward)) != 10] == -1).all()
+    assert torch.equal(td["next", "terminated"].squeeze(-1), reward == 0)
+    np.testing.assert_array_equal(td["observation"][:59].numpy(), train["observations"][:59])
+    np.testing.assert_array_equal(td["action"][:59].numpy(), np.clip(train["actions"][:59], -1 + 1e-5, 1 - 1e-5))
+    assert "validation   59 transitions" in data.summary()
+
+
+def test_npz_without_val_trains_without_validation(ogbench_file, tmp_path):
+    path = tmp_path / "cube-single-noval.npz"
+    path.write_bytes(ogbench_file.read_bytes())
+    data = load_dataset(str(path))
+    assert data.validation is None and data.data.shape[0] == 2000
+    assert f"validation   none: {tmp_path / 'cube-single-noval-val.npz'} is missing, training without validation data" in data.summary()

@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Evaluator
-from torchrl.envs import DoubleToFloat, TransformedEnv
+from torchrl.envs import CatTensors, Compose, DoubleToFloat, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.libs.gym import GymWrapper
 from torchrl.modules import OneStepPolicy
@@ -65,7 +65,9 @@ class SuccessInfo(gymnasium.Wrapper):
 
 def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
     """The dataset's evaluation environment as a TorchRL env with float32
-    observations, and its episode step limit."""
+    observations, and its episode step limit. A dict observation is concatenated
+    into ``observation`` in the dataset's order (``dataset.observation_keys``), as
+    the dataset flattened it."""
     gym_env = dataset.make_env()
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
     if dataset.kind == "ogbench":
@@ -73,7 +75,11 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
     env = GymWrapper(gym_env, device="cpu")
     if dataset.kind == "ogbench":
         env.set_info_dict_reader(default_info_dict_reader(["success"]))
-    env = TransformedEnv(env, DoubleToFloat())
+    transforms = [DoubleToFloat()]
+    if dataset.observation_keys is not None:
+        keys = [key[0] if len(key) == 1 else key for key in dataset.observation_keys]
+        transforms.append(CatTensors(in_keys=keys, out_key="observation", del_keys=True, sort=False))
+    env = TransformedEnv(env, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
     return env, max_steps or 1000

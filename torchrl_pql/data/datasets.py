@@ -2,15 +2,22 @@
 
 A dataset is addressed by a string:
 
-- ``ogbench:<name>``: an OGBench single-task dataset such as
-  ``cube-single-play-singletask-task2-v0``, read from ``<data_dir>/ogbench``
-  (no download: make it with ``torchrl-pql generate``). Names without
-  ``-taskN`` use OGBench's default task.
+- ``ogbench:<name>``: any official state-based OGBench dataset or single-task
+  name (:data:`OGBENCH_DATASETS`: pointmaze, antmaze, humanoidmaze and antsoccer
+  navigate / stitch / explore, cube, scene and puzzle play / noisy), such as
+  ``antmaze-large-navigate-singletask-v0``. It resolves as
+  ``ogbench.make_env_and_datasets`` does: ``<data_dir>/ogbench/<dataset>.npz``
+  (and ``-val.npz``) is used where it exists, which includes the manipulation
+  files ``torchrl-pql generate`` writes there; otherwise OGBench's own
+  downloader fetches it. Names without ``-taskN``, and dataset names without
+  ``singletask``, use OGBench's default task.
 - ``minari:<id>``: any Minari dataset id (``mujoco/hopper/medium-v0``,
-  ``D4RL/pen/human-v2``), downloaded by Minari for users with a network or
-  read from the local Minari cache.
+  ``D4RL/pen/human-v2``), downloaded by Minari (its Hugging Face remote) for
+  users with a network or read from the local Minari cache. Dict observations
+  (D4RL AntMaze) are flattened in the order of :func:`observation_order`.
 - a path to an OGBench-format ``.npz`` file whose name starts with the
-  environment (``cube-single-play-200ep-v0.npz``); ``task`` picks the task.
+  environment (``cube-single-play-200ep-v0.npz``); ``task`` picks the task. A
+  missing ``-val.npz`` beside it only means no validation data (the summary says so).
 
 Every dataset becomes one flat TensorDict of transitions with TorchRL's keys
 ``observation``, ``action``, ``("next", "observation" | "reward" | "done" |
@@ -38,8 +45,6 @@ from torchrl_pql.data.generate import ENVS
 
 ACTION_CLIP = 1 - 1e-5
 DATA_DIR_ENV = "TORCHRL_PQL_DATA"
-# OGBench's default evaluation task of each manipulation environment.
-DEFAULT_TASKS = {"cube-single": 2, "cube-double": 2, "scene": 2, "puzzle-3x3": 4, "puzzle-4x4": 4}
 OGBENCH_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 
 
@@ -68,6 +73,11 @@ class OfflineDataset:
     kind: str  # "ogbench" or "minari"
     clipped_actions: int = 0
     ref_scores: tuple[float, float] | None = None  # D4RL (min, max) reference returns
+    validation: TensorDict | None = None  # OGBench's -val.npz split, for held-out checks
+    validation_note: str | None = None  # what the summary says about it
+    # Dict observations: the key paths concatenated, in this order, into ``observation``
+    # (see :func:`observation_order`); the evaluation env concatenates the same way.
+    observation_keys: tuple[tuple[str, ...], ...] | None = None
 
     @property
     def observation_dim(self) -> int:
@@ -90,6 +100,10 @@ class OfflineDataset:
             f"reward       [{reward.min().item():.4g}, {reward.max().item():.4g}], mean {reward.mean().item():.4g}",
             f"terminated   {int(self.data['next', 'terminated'].sum()):,} transitions",
         ]
+        if self.observation_keys is not None:
+            lines.insert(5, f"             (a dict, flattened in the order {', '.join('/'.join(k) for k in self.observation_keys)})")
+        if self.validation_note is not None:
+            lines.append(f"validation   {self.validation_note}")
         return "\n".join(lines)
 
     def replay_buffer(self, batch_size: int, *, device: str | torch.device = "cpu") -> TensorDictReplayBuffer:
@@ -165,24 +179,111 @@ def _transitions(obs, action, next_obs, reward, terminated, done, episode) -> Te
 
 # ----------------------------------------------------------------------------- OGBench
 
+# OGBench's official state-based datasets (its README's list): environment -> dataset types.
+# Powderworld (discrete actions) and the visual-* datasets (pixels) are not for a flow policy
+# on state vectors, so they are not listed.
+_MAZES = ("medium", "large", "giant", "teleport")
+OGBENCH_DATASETS: dict[str, tuple[str, ...]] = {
+    **{f"pointmaze-{m}": ("navigate", "stitch") for m in _MAZES},
+    **{f"antmaze-{m}": ("navigate", "stitch") + (("explore",) if m != "giant" else ()) for m in _MAZES},
+    **{f"humanoidmaze-{m}": ("navigate", "stitch") for m in _MAZES[:3]},
+    **{f"antsoccer-{m}": ("navigate", "stitch") for m in ("arena", "medium")},
+    **{f"cube-{n}": ("play", "noisy") for n in ("single", "double", "triple", "quadruple")},
+    "scene": ("play", "noisy"),
+    **{f"puzzle-{n}": ("play", "noisy") for n in ("3x3", "4x4", "4x5", "4x6")},
+}
+# The task OGBench evaluates when a single-task name has no ``-taskN`` (its environments'
+# ``reward_task_id=0``; tests/test_datasets.py checks this table against OGBench).
+DEFAULT_TASKS = {
+    **{env: 1 for env in OGBENCH_DATASETS if "maze" in env},
+    **{env: 4 for env in OGBENCH_DATASETS if env.startswith("antsoccer")},
+    **{env: 2 for env in OGBENCH_DATASETS if env.startswith(("cube", "scene"))},
+    "puzzle-3x3": 4, "puzzle-4x4": 4, "puzzle-4x5": 2, "puzzle-4x6": 2,
+}
+OGBENCH_EXAMPLE = "antmaze-large-navigate-singletask-v0"
 
-def _parse_ogbench_name(name: str) -> tuple[str, int, str]:
-    """``cube-single-play-singletask-task2-v0`` -> (env, task, dataset file stem)."""
-    match = re.fullmatch(r"(?P<env>[a-z0-9x-]+?)-(?P<type>play|noisy|navigate|stitch|explore)-singletask(?:-task(?P<task>\d))?-v0", name)
-    if match is None or match["env"] not in ENVS:
+
+@dataclasses.dataclass(frozen=True)
+class OGBenchName:
+    """A parsed OGBench name: ``<env>-<type>[-singletask[-taskN]]-v0``."""
+
+    env: str
+    type: str
+    task: int
+
+    @property
+    def dataset(self) -> str:
+        """The dataset (file stem) OGBench downloads: ``antmaze-large-navigate-v0``."""
+        return f"{self.env}-{self.type}-v0"
+
+    @property
+    def singletask(self) -> str:
+        """The single-task dataset name: ``antmaze-large-navigate-singletask-task1-v0``."""
+        return f"{self.env}-{self.type}-singletask-task{self.task}-v0"
+
+    @property
+    def env_id(self) -> str:
+        """The gymnasium id of the evaluation environment: ``antmaze-large-singletask-task1-v0``."""
+        return f"{self.env}-singletask-task{self.task}-v0"
+
+
+def parse_ogbench_name(name: str, task: int | None = None) -> OGBenchName:
+    """Parses an official OGBench dataset or single-task name; a dataset name (no
+    ``singletask``) means its default task, as a single-task name without ``-taskN`` does."""
+    match = re.fullmatch(r"(?P<env>[a-z0-9x-]+?)-(?P<type>[a-z]+)(?P<single>-singletask(?:-task(?P<task>\d+))?)?-v0", name)
+    if match is None or match["env"] not in OGBENCH_DATASETS:
         raise DatasetError(
-            f"ogbench: {name!r} is not an OGBench manipulation single-task name such as "
-            f"'cube-single-play-singletask-task2-v0' (environments: {', '.join(ENVS)})"
+            f"ogbench: {name!r} is not an official OGBench state-based dataset or single-task name such as "
+            f"{OGBENCH_EXAMPLE!r} (environments: {', '.join(OGBENCH_DATASETS)})"
         )
-    env = match["env"]
-    task = int(match["task"]) if match["task"] else DEFAULT_TASKS[env]
-    return env, task, f"{env}-{match['type']}-v0"
+    env, types = match["env"], OGBENCH_DATASETS[match["env"]]
+    if match["type"] not in types:
+        raise DatasetError(f"ogbench: {name!r}: OGBench has no {match['type']!r} dataset of {env} (it has {', '.join(types)})")
+    task = task if task is not None else int(match["task"]) if match["task"] else DEFAULT_TASKS[env]
+    if not 1 <= task <= 5:
+        raise DatasetError(f"ogbench: task must be 1 to 5, got {task} ({name!r})")
+    return OGBenchName(env, match["type"], task)
+
+
+def _val_path(path: pathlib.Path) -> pathlib.Path:
+    return path.with_name(path.name.replace(".npz", "-val.npz"))  # as ogbench.make_env_and_datasets names it
+
+
+def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
+    """``<root>/<dataset>.npz`` and its ``-val.npz``, fetched by OGBench's own downloader
+    (``ogbench.download_datasets``, what ``make_env_and_datasets`` calls) when missing.
+    A failed download is one line naming the file, where it would be saved and, for the
+    manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
+    import http.client
+    import urllib.error
+
+    import ogbench
+    from ogbench.utils import DATASET_URL
+
+    path = root / f"{name.dataset}.npz"
+    if path.exists():
+        return path
+    try:
+        ogbench.download_datasets([name.dataset], dataset_dir=str(root))
+    except (urllib.error.URLError, http.client.HTTPException, OSError) as err:
+        for partial in root.glob(f"{name.dataset}*.npz.tmp"):  # what the downloader leaves behind
+            partial.unlink()
+        if not path.exists():
+            hint = ""
+            if name.type == "play" and name.env in ENVS:
+                hint = f"; or make it here with `torchrl-pql generate {name.env} --data-dir {root.parent}`"
+            reason = " ".join(f"{type(err).__name__}: {err}".split())
+            raise DatasetError(
+                f"ogbench: {path.name} is missing and its download from {DATASET_URL}/{path.name} failed ({reason}); "
+                f"it would be saved as {path}{hint}"
+            ) from err
+    return path
 
 
 def check_ogbench_file(path: pathlib.Path) -> None:
     """Opens an OGBench ``.npz`` file and checks its keys, lengths and values."""
     if not path.exists():
-        raise DatasetError(f"ogbench: dataset file {path} does not exist (make it with `torchrl-pql generate`)")
+        raise DatasetError(f"ogbench: dataset file {path} does not exist")
     try:
         with np.load(path) as file:
             missing = [key for key in ("observations", "actions", "terminals", "qpos") if key not in file.files]
@@ -198,34 +299,60 @@ def check_ogbench_file(path: pathlib.Path) -> None:
         raise DatasetError(f"{path}: key 'terminals' does not end an episode at the last row (truncated file?)")
 
 
+def _ogbench_split(path: pathlib.Path, name: OGBenchName, env, low, high) -> tuple[TensorDict, int]:
+    """One OGBench file as transitions, relabelled for the task by OGBench itself: this is
+    ``ogbench.make_env_and_datasets(..., dataset_path=...)`` for one file, so that a
+    missing ``-val.npz`` does not stop training."""
+    import ogbench
+    from ogbench.relabel_utils import relabel_dataset
+
+    check_ogbench_file(path)
+    split = ogbench.load_dataset(str(path), compact_dataset=False, add_info=True)
+    relabel_dataset(name.env_id, env, split)
+    action, clipped = _to_unit_actions(split["actions"], low, high, str(path))
+    terminated = split["masks"] == 0
+    done = (split["terminals"] > 0) | terminated
+    episode = np.concatenate([[0], np.cumsum(split["terminals"][:-1] > 0)])
+    return _transitions(split["observations"], action, split["next_observations"], split["rewards"], terminated, done, episode), clipped
+
+
 def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> OfflineDataset:
-    """Loads an OGBench file through ``ogbench.make_env_and_datasets`` (its reward relabelling)."""
+    """Loads an OGBench file (and its ``-val.npz`` where it exists) with OGBench's reward
+    relabelling for the single task.
+
+    Reward and success timing are OGBench 1.2's: the relabelled reward of a transition is
+    ``successes(s) - number of subtasks`` (locomotion: ``success(s) - 1``) of the state
+    *before* the action, ``mask = 0`` where ``s`` succeeds, and the single-task
+    environments (``success_timing="pre"``) reward and terminate the same way. OGBench
+    1.1.0, which the reference FQL pinned, had the datasets labelled identically but its
+    environments judged the state *after* the action, so there a successful evaluation
+    episode ends one step earlier with a return higher by one; success rates agree,
+    except for a goal first reached by the very last action of an episode, which 1.1.0
+    counts and 1.2 does not.
+    """
     import ogbench
 
-    _, parsed_task, stem = _parse_ogbench_name(name)
-    task = parsed_task if task is None else task
-    if not 1 <= task <= 5:
-        raise DatasetError(f"ogbench: task must be 1 to 5, got {task}")
-    name = f"{stem[:-3]}-singletask-task{task}-v0"  # stem is <env>-<type>-v0
-    check_ogbench_file(path)
-    env, train, _ = ogbench.make_env_and_datasets(name, dataset_path=str(path), compact_dataset=False)
-    where = str(path)
+    parsed = parse_ogbench_name(name, task)
+    env = ogbench.make_env_and_datasets(parsed.singletask, env_only=True)
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
-    action, clipped = _to_unit_actions(train["actions"], low, high, where)
-    terminated = train["masks"] == 0
-    done = (train["terminals"] > 0) | terminated
-    episode = np.concatenate([[0], np.cumsum(train["terminals"][:-1] > 0)])
-    data = _transitions(train["observations"], action, train["next_observations"], train["rewards"], terminated, done, episode)
+    data, clipped = _ogbench_split(path, parsed, env, low, high)
+    val_path = _val_path(path)
+    validation, note = None, f"none: {val_path} is missing, training without validation data"
+    if val_path.exists():
+        validation, _ = _ogbench_split(val_path, parsed, env, low, high)
+        note = f"{validation.shape[0]:,} transitions ({val_path})"
     env.close()
     return OfflineDataset(
-        name=f"ogbench:{name}",
-        source=where,
+        name=f"ogbench:{parsed.singletask}",
+        source=str(path),
         data=data,
-        make_env=lambda: ogbench.make_env_and_datasets(name, env_only=True),
+        make_env=lambda: ogbench.make_env_and_datasets(parsed.singletask, env_only=True),
         action_low=low,
         action_high=high,
         kind="ogbench",
         clipped_actions=clipped,
+        validation=validation,
+        validation_note=note,
     )
 
 
@@ -243,12 +370,15 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
     :class:`OfflineDataset` with the evaluation environment.
 
     Args:
-        dataset_id (str): an OGBench single-task name (``-taskN`` optional).
+        dataset_id (str): an official OGBench dataset or single-task name (``-taskN``
+            optional; a dataset name means its default task).
         batch_size (int, optional): default sampling batch size.
 
     Keyword Args:
         root (path, optional): directory holding ``<dataset>.npz`` (default
             ``<data dir>/ogbench``); ignored with ``dataset_path``.
+        download (bool, optional): fetch a missing file with OGBench's downloader
+            (default ``True``).
         dataset_path (path, optional): an OGBench-format ``.npz`` file to read instead.
         task (int, optional): evaluation task 1-5, overriding the name's.
         sampler, writer, transform, prefetch: as for any TorchRL replay buffer
@@ -256,10 +386,16 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
     """
 
     def __init__(self, dataset_id: str, batch_size: int | None = None, *, root=None, dataset_path=None, task: int | None = None,
-                 sampler=None, writer=None, transform=None, prefetch: int | None = None) -> None:
+                 download: bool = True, sampler=None, writer=None, transform=None, prefetch: int | None = None) -> None:
         self.dataset_id = dataset_id
         self.root = pathlib.Path(root).expanduser() if root is not None else default_data_dir() / "ogbench"
-        self._path = pathlib.Path(dataset_path).expanduser() if dataset_path is not None else self.root / f"{_parse_ogbench_name(dataset_id)[2]}.npz"
+        if dataset_path is not None:
+            self._path = pathlib.Path(dataset_path).expanduser()
+        else:
+            name = parse_ogbench_name(dataset_id, task)
+            self._path = self.root / f"{name.dataset}.npz"
+            if download:
+                download_ogbench(name, self.root)
         self.offline = load_ogbench(dataset_id, self._path, task=task)
         data = self.offline.data
         super().__init__(
@@ -283,22 +419,60 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
 # ----------------------------------------------------------------------------- Minari
 
 
-def _minari_arrays(dataset) -> dict[str, np.ndarray]:
-    """Reads every episode with Minari itself, in episode-id order."""
-    parts: dict[str, list] = {k: [] for k in ("obs", "next_obs", "action", "reward", "terminated", "truncated", "episode")}
+def observation_order(observation) -> list[tuple[str, ...]]:
+    """The key paths of a (nested) dict observation in the fixed order it is flattened:
+    at every level ``observation`` first, then the other keys sorted. D4RL AntMaze's
+    ``{observation, achieved_goal, desired_goal}`` becomes ``observation`` (the ant's
+    state), ``achieved_goal`` (its x, y), ``desired_goal`` (the goal's x, y). A flat
+    observation is the single path ``()``."""
+    if not isinstance(observation, dict):
+        return [()]
+    keys = sorted(observation, key=lambda k: (k != "observation", k))
+    return [(key, *rest) for key in keys for rest in observation_order(observation[key])]
+
+
+def _leaf(observation, path: tuple[str, ...]):
+    for key in path:
+        observation = observation[key]
+    return np.asarray(observation)
+
+
+def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
+    """Reads every episode with Minari itself, in episode-id order: TorchRL's keys
+    (observations per key path of :func:`observation_order`) to arrays, and the order."""
+    where = f"minari:{dataset.spec.dataset_id}"
+    parts: dict = {}
+    order = None
     for episode in sorted(dataset.iterate_episodes(), key=lambda e: e.id):
-        obs = np.asarray(episode.observations)
-        if obs.dtype == object or obs.ndim != 2:
-            raise DatasetError(f"minari:{dataset.spec.dataset_id}: only flat Box observations are supported, got {obs.shape}")
+        order = order or observation_order(episode.observations)
         steps = len(episode.actions)
-        parts["obs"].append(obs[:-1])
-        parts["next_obs"].append(obs[1:])
-        parts["action"].append(np.asarray(episode.actions).reshape(steps, -1))
-        parts["reward"].append(np.asarray(episode.rewards))
-        parts["terminated"].append(np.asarray(episode.terminations))
-        parts["truncated"].append(np.asarray(episode.truncations))
-        parts["episode"].append(np.full(steps, episode.id))
-    return {k: np.concatenate(v) for k, v in parts.items()}
+        values = {}
+        for path in order:
+            obs = _leaf(episode.observations, path)
+            if obs.dtype == object or obs.ndim != 2:
+                key = "/".join(("observations",) + path)
+                raise DatasetError(f"{where}: key {key!r} is not a vector per step (shape {obs.shape}, dtype {obs.dtype})")
+            values[("observation", *path)] = obs[:-1]
+            values[("next", "observation", *path)] = obs[1:]
+        values["action"] = np.asarray(episode.actions).reshape(steps, -1)
+        values[("next", "reward")] = np.asarray(episode.rewards).reshape(steps, 1)
+        values[("next", "terminated")] = np.asarray(episode.terminations).reshape(steps, 1)
+        values[("next", "truncated")] = np.asarray(episode.truncations).reshape(steps, 1)
+        values["episode"] = np.full(steps, episode.id)
+        for key, value in values.items():
+            parts.setdefault(key, []).append(value)
+    if order is None:
+        raise DatasetError(f"{where}: the dataset has no episodes")
+    return {k: np.concatenate(v) for k, v in parts.items()}, order
+
+
+def _make_minari_env(dataset):
+    def make_env():
+        import gymnasium_robotics  # noqa: F401  (registers D4RL's Adroit, Kitchen and AntMaze environments)
+
+        return dataset.recover_environment()
+
+    return make_env
 
 
 def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
@@ -307,7 +481,8 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     torchrl 0.15 returns all-zero storage (it memory-maps an empty copy of the
     data it read). We detect that by comparing with Minari's own episodes and,
     when the storage disagrees, write Minari's values into it; the result is
-    then checked equal to what Minari reads.
+    then checked equal to what Minari reads. Dict observations are stored by
+    TorchRL as nested keys and flattened here (:func:`observation_order`).
     """
     import minari
     from torchrl.data.datasets import load_dataset as torchrl_load_dataset
@@ -319,22 +494,15 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     try:
         dataset = minari.load_dataset(dataset_id, download=not local)
     except Exception as err:  # minari raises several types for unknown or unreachable ids
-        raise DatasetError(f"{where}: Minari could not load it ({type(err).__name__}: {err})") from err
-    arrays = _minari_arrays(dataset)
-    validate_transitions(arrays, where)
+        reason = " ".join(f"{type(err).__name__}: {err}".split())
+        raise DatasetError(f"{where}: Minari could not load it ({reason})") from err
+    expected, order = _minari_arrays(dataset)
+    validate_transitions({"/".join(k) if isinstance(k, tuple) else k: v for k, v in expected.items()}, where)
     replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay
         f"minari:{dataset_id}", batch_size=1, root=str(root), download=True, load_from_local_minari=True
     )
     stored = replay[:]
-    expected = {
-        "observation": arrays["obs"],
-        "action": arrays["action"],
-        ("next", "observation"): arrays["next_obs"],
-        ("next", "reward"): arrays["reward"].reshape(-1, 1),
-        ("next", "terminated"): arrays["terminated"].reshape(-1, 1),
-        ("next", "truncated"): arrays["truncated"].reshape(-1, 1),
-    }
-    n = len(arrays["obs"])
+    n = len(expected["action"])
 
     def matches(td) -> bool:
         return all(np.array_equal(td.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items())
@@ -347,7 +515,6 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         for key, value in expected.items():
             fixed.set(key, torch.as_tensor(value).to(fixed.get(key).dtype).reshape(fixed.get(key).shape))
         fixed.set(("next", "done"), fixed.get(("next", "terminated")) | fixed.get(("next", "truncated")))
-        fixed.set("episode", torch.as_tensor(arrays["episode"]).to(fixed.get("episode").dtype))
         replay.storage.set(torch.arange(n), fixed, set_cursor=False)
         stored = replay[:]
         if not matches(stored):
@@ -355,10 +522,14 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     space = dataset.spec.action_space
     low, high = np.asarray(space.low, np.float64).reshape(-1), np.asarray(space.high, np.float64).reshape(-1)
     action, clipped = _to_unit_actions(stored["action"].numpy().astype(np.float64), low, high, where)
+
+    def flat(prefix: tuple[str, ...]) -> np.ndarray:
+        return np.concatenate([stored.get((*prefix, *path)).numpy().reshape(n, -1) for path in order], axis=-1)
+
     data = _transitions(
-        stored["observation"].numpy(),
+        flat(("observation",)),
         action,
-        stored["next", "observation"].numpy(),
+        flat(("next", "observation")),
         stored["next", "reward"].numpy(),
         stored["next", "terminated"].numpy(),
         stored["next", "done"].numpy(),
@@ -373,12 +544,13 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         name=where,
         source=str(pathlib.Path(replay.data_path_root)),
         data=data,
-        make_env=dataset.recover_environment,
+        make_env=_make_minari_env(dataset),
         action_low=low,
         action_high=high,
         kind="minari",
         clipped_actions=clipped,
         ref_scores=ref,
+        observation_keys=None if order == [()] else tuple(order),
     )
 
 
@@ -403,13 +575,14 @@ def load_dataset(
     if spec.startswith("minari:"):
         return load_minari(spec[len("minari:"):], root=data_dir / "minari", download=download)
     if spec.startswith("ogbench:"):
-        return torchrl_load_dataset(spec, root=data_dir / "ogbench", task=task).offline
+        return torchrl_load_dataset(spec, root=data_dir / "ogbench", task=task, download=download).offline
     path = pathlib.Path(spec).expanduser()
     if path.suffix == ".npz":
-        env = next((e for e in sorted(ENVS, key=len, reverse=True) if path.name.startswith(e + "-")), None)
+        env = next((e for e in sorted(OGBENCH_DATASETS, key=len, reverse=True) if path.name.startswith(e + "-")), None)
         if env is None:
-            raise DatasetError(f"{path}: the file name must start with an OGBench environment ({', '.join(ENVS)})")
-        return torchrl_load_dataset(f"ogbench:{env}-play-singletask-v0", dataset_path=path, task=task).offline
+            raise DatasetError(f"{path}: the file name must start with an OGBench environment ({', '.join(OGBENCH_DATASETS)})")
+        kind = next((t for t in OGBENCH_DATASETS[env] if path.name.startswith(f"{env}-{t}-")), OGBENCH_DATASETS[env][0])
+        return torchrl_load_dataset(f"ogbench:{env}-{kind}-singletask-v0", dataset_path=path, task=task).offline
     raise DatasetError(f"unknown dataset {spec!r}: use ogbench:<name>, minari:<id> or a path to an OGBench .npz file")
 
 
