@@ -314,3 +314,126 @@ def test_npz_without_val_trains_without_validation(ogbench_file, tmp_path):
     data = load_dataset(str(path))
     assert data.validation is None and data.data.shape[0] == 2000
     assert f"validation   none: {tmp_path / 'cube-single-noval-val.npz'} is missing, training without validation data" in data.summary()
+
+
+# ----------------------------------------------------------------------------- Minari remotes and D4RL families
+
+
+def test_minari_remote_clients_construct_and_fail_only_on_the_connection(tmp_path, monkeypatch, no_network):
+    """Minari's hf and gcs extras are installed: the remote clients construct, and an
+    uncached id fails on the connection alone, in one line (no ImportError)."""
+    import huggingface_hub.utils._http as hf_http
+    from minari.storage.remotes import get_cloud_storage
+
+    assert type(get_cloud_storage("hf://farama-minari")).__name__ == "HuggingFaceStorage"
+    assert type(get_cloud_storage("gcp://minari-datasets")).__name__ == "GCPStorage"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
+    monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)  # the hub's retries, without the waits
+    with pytest.raises(DatasetError) as info:
+        load_minari("D4RL/pen/human-v2", root=tmp_path / "torchrl")
+    message = str(info.value)
+    assert message.startswith("minari:D4RL/pen/human-v2: Minari could not load it (") and "\n" not in message
+    assert "ConnectError" in message and "network is unreachable" in message
+    assert "ImportError" not in message and "not installed" not in message
+
+
+# Each family on a dataset made here with minari.DataCollector on the real environment.
+FAMILIES = {
+    "hopper": ("pqltest/hopper/random-v0", "Hopper-v5", 11, None),
+    "pen": ("pqltest/pen/random-v0", "AdroitHandPen-v1", 45, None),
+    "antmaze": ("pqltest/antmaze/random-v0", "AntMaze_UMaze-v5", 109, (("observation",), ("achieved_goal",), ("desired_goal",))),
+}
+
+
+@pytest.fixture(scope="session")
+def minari_families(minari_dataset):
+    from helpers import create_minari_env_dataset
+
+    _, root = minari_dataset  # the same MINARI_DATASETS_PATH as the Pendulum dataset
+    return {family: create_minari_env_dataset(root / "datasets", dataset_id, env_id, episodes=3, steps=25)
+            for family, (dataset_id, env_id, _, _) in FAMILIES.items()}, root
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_minari_family_round_trip(minari_families, family):
+    from torchrl_pql.data.datasets import observation_order
+    from torchrl_pql.evaluate import make_torchrl_env
+
+    datasets, root = minari_families
+    dataset_id, env_id, obs_dim, keys = FAMILIES[family]
+    data = load_minari(dataset_id, root=root / "torchrl", download=False)
+    td, episodes = data.data, sorted(datasets[family].iterate_episodes(), key=lambda e: e.id)
+    assert data.observation_dim == obs_dim and data.observation_keys == keys
+
+    def flat(observations):
+        return np.concatenate([np.asarray(observations[k[0]] if k else observations) for k in observation_order(observations)], -1)
+
+    obs = np.concatenate([flat(e.observations)[:-1] for e in episodes]).astype(np.float32)
+    next_obs = np.concatenate([flat(e.observations)[1:] for e in episodes]).astype(np.float32)
+    assert np.abs(obs).sum() > 0  # not torchrl 0.15's zeros
+    np.testing.assert_array_equal(td["observation"].numpy(), obs)
+    np.testing.assert_array_equal(td["next", "observation"].numpy(), next_obs)
+    space = datasets[family].spec.action_space
+    actions = np.concatenate([e.actions for e in episodes])
+    np.testing.assert_allclose(td["action"].numpy(), np.clip(2 * (actions - space.low) / (space.high - space.low) - 1, -1 + 1e-5, 1 - 1e-5), atol=1e-6)
+    np.testing.assert_allclose(td["next", "reward"].squeeze(-1).numpy(), np.concatenate([e.rewards for e in episodes]).astype(np.float32))
+    np.testing.assert_array_equal(td["next", "terminated"].squeeze(-1).numpy(), np.concatenate([e.terminations for e in episodes]))
+    ends = np.cumsum([len(e.actions) for e in episodes]) - 1
+    np.testing.assert_array_equal(np.nonzero(td["next", "done"].squeeze(-1).numpy())[0], ends)
+    np.testing.assert_array_equal(td["episode"].numpy(), np.repeat([e.id for e in episodes], [len(e.actions) for e in episodes]))
+    # The evaluation environment is recovered (gymnasium-robotics for Adroit and AntMaze)
+    # and its observation is flattened in the dataset's order.
+    env, max_steps = make_torchrl_env(data, seed=0)
+    assert max_steps == 25 and env.observation_spec["observation"].shape == (obs_dim,)
+    if keys is not None:
+        from tensordict import TensorDict
+
+        raw, _ = data.make_env().reset(seed=3)
+        concatenated = env.transform[-1](TensorDict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in raw.items()}))
+        np.testing.assert_array_equal(concatenated["observation"].numpy(), flat(raw).astype(np.float32))
+        assert "a dict, flattened in the order observation, achieved_goal, desired_goal" in data.summary()
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_minari_family_trains_and_evaluates_through_the_cli(minari_families, family, tmp_path, capsys):
+    import json
+
+    from torchrl_pql.cli import main
+
+    _, root = minari_families
+    dataset_id = FAMILIES[family][0]
+    run = tmp_path / "run"
+    args = ["train", f"minari:{dataset_id}", "--data-dir", str(root / "cli"), "--run-dir", str(run), "--hidden-sizes", "16", "16",
+            "--batch-size", "32", "--log-interval", "2", "--no-progress", "--steps", "2", "--eval-interval", "2", "--eval-episodes", "1"]
+    assert main(args) == 0
+    assert "eval return" in capsys.readouterr().out
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(root / "cli")]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["step"] == 2 and 1 <= result["episode_length"] <= 25 and np.isfinite(result["return"])
+
+
+@pytest.mark.slow
+def test_antmaze_by_name_trains_and_evaluates_through_the_cli(antmaze_files, tmp_path, capsys, no_network):
+    """`torchrl-pql train ogbench:antmaze-large-navigate-singletask-v0` on a file under the
+    official name: FQL's antmaze preset, a few steps, one episode on the real environment."""
+    import json
+    import shutil
+
+    from torchrl_pql.cli import main
+
+    root, _ = antmaze_files
+    shutil.copytree(root, tmp_path / "ogbench")
+    run = tmp_path / "run"
+    args = ["train", "ogbench:antmaze-large-navigate-singletask-v0", "--data-dir", str(tmp_path), "--run-dir", str(run),
+            "--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress", "--steps", "2",
+            "--eval-interval", "2", "--eval-episodes", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "dataset      ogbench:antmaze-large-navigate-singletask-task1-v0" in out and "eval success" in out
+    config = json.loads((run / "config.json").read_text())
+    assert config["loss"]["alpha"] == 10.0 and config["loss"]["q_aggregation"] == "min" and config["loss"]["gamma"] == 0.99
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(tmp_path)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episode_length"] == 1000 and result["success"] in (0.0, 100.0)
+    assert main(["info", "ogbench:antmaze-large-navigate-v0", "--data-dir", str(tmp_path)]) == 0
+    assert "validation   59 transitions" in capsys.readouterr().out
