@@ -4,17 +4,22 @@ Each entry is ``(glob pattern over the dataset name, overrides)``, overrides key
 by dotted config paths (``torchrl_pql.config``); every
 matching entry applies, in order, so later, more specific entries win.
 Dataset names are the resolved ones: ``ogbench:<singletask name>`` or
-``minari:<id>``.
+``minari:<id>``. :data:`PAPER_DATASETS` lists every dataset of the paper's
+Tables 1-3 by the name that loads it.
 """
 from __future__ import annotations
 
 from fnmatch import fnmatch
 
-# PQL's own settings (lambda = 0.015, Beta(3, 3); paper Table 7) are the config's defaults.
+# PQL's own settings are the config's defaults and hold for every task: lambda = 0.015 and
+# Beta(3, 3) time sampling (paper Appendix E.3 and Table 7: "we selected lambda = 0.015 /
+# alpha = 3.0 for all main experiments"); 1M gradient steps, 500k on D4RL (Table 7).
+# FQL publishes navigate settings for OGBench locomotion; its stitch and explore
+# datasets, and the noisy manipulation ones, take the same (the patterns cover them).
 # Keys are dotted paths of torchrl_pql.config.PQLConfig.
 
 TASK_PRESETS: list[tuple[str, dict]] = [
-    # OGBench (FQL README)
+    # OGBench (FQL README); discount 0.995 for antmaze-giant, humanoidmaze, antsoccer (paper Table 7)
     ("ogbench:antmaze-*", {"loss.alpha": 10.0, "loss.q_aggregation": "min"}),
     ("ogbench:antmaze-giant-*", {"loss.gamma": 0.995}),
     ("ogbench:humanoidmaze-*", {"loss.alpha": 30.0, "loss.gamma": 0.995}),
@@ -42,13 +47,36 @@ TASK_PRESETS: list[tuple[str, dict]] = [
     ("minari:D4RL/relocate/human-*", {"loss.alpha": 10000.0}),
     ("minari:D4RL/relocate/cloned-*", {"loss.alpha": 30000.0}),
     ("minari:D4RL/relocate/expert-*", {"loss.alpha": 30000.0}),
-    # D4RL gym-mujoco: FQL publishes no alpha; its README recommends normalize_q_loss
-    # and a search over alpha in {0.03, 0.1, 0.3, 1, 3, 10}.
-    ("minari:mujoco/*", {"loss.normalize_q_loss": True}),
-    ("minari:D4RL/halfcheetah/*", {"loss.normalize_q_loss": True}),
-    ("minari:D4RL/hopper/*", {"loss.normalize_q_loss": True}),
-    ("minari:D4RL/walker2d/*", {"loss.normalize_q_loss": True}),
+    # Gym-MuJoCo (Minari's mujoco/ namespace): FQL publishes no alpha; its README recommends
+    # normalize_q_loss and a search over alpha in {0.03, 0.1, 0.3, 1, 3, 10}. 500k steps (D4RL).
+    ("minari:mujoco/*", {"loss.normalize_q_loss": True, "trainer.steps": 500_000}),
 ]
+
+# The datasets of the paper's Tables 1-3 (paper's name -> the dataset name that loads it).
+# D4RL's gym-mujoco files are not on Minari, which re-collected the locomotion data on the
+# v5 environments (mujoco/<env>/medium-v0, a counterpart of D4RL's medium level, not the
+# same data); its medium-replay and medium-expert levels have no Minari counterpart (None).
+_LEVELS = {"medium-expert": None, "medium": "medium-v0", "medium-replay": None}
+PAPER_DATASETS: dict[str, dict[str, str | None]] = {
+    "Table 1 (D4RL Gym-MuJoCo)": {
+        f"{env}-{level}-v2": (f"minari:mujoco/{env}/{minari}" if minari else None)
+        for env in ("halfcheetah", "hopper", "walker2d") for level, minari in _LEVELS.items()
+    },
+    "Table 2 (D4RL Adroit)": {
+        f"{env}-{level}-v1": f"minari:D4RL/{env}/{level}-v2"
+        for env in ("pen", "door", "hammer", "relocate") for level in ("human", "cloned", "expert")
+    },
+    "Table 3 (OGBench)": {
+        name: f"ogbench:{name}"
+        for name in (
+            "antmaze-large-navigate-singletask-v0", "antmaze-giant-navigate-singletask-v0",
+            "humanoidmaze-medium-navigate-singletask-v0", "humanoidmaze-large-navigate-singletask-v0",
+            "antsoccer-arena-navigate-singletask-v0", "cube-single-play-singletask-v0",
+            "cube-double-play-singletask-v0", "scene-play-singletask-v0",
+            "puzzle-3x3-play-singletask-v0", "puzzle-4x4-play-singletask-v0",
+        )
+    },
+}
 
 
 def task_preset(dataset_name: str) -> dict:
