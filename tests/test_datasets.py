@@ -334,6 +334,7 @@ def test_minari_remote_clients_construct_and_fail_only_on_the_connection(tmp_pat
     message = str(info.value)
     assert message.startswith("minari:D4RL/pen/human-v2: Minari could not load it (") and "\n" not in message
     assert "ConnectError" in message and "network is unreachable" in message
+    assert message.endswith(f"it would be saved in {tmp_path / 'empty' / 'D4RL' / 'pen' / 'human-v2'}")
     assert "ImportError" not in message and "not installed" not in message
 
 

@@ -495,7 +495,8 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         dataset = minari.load_dataset(dataset_id, download=not local)
     except Exception as err:  # minari raises several types for unknown or unreachable ids
         reason = " ".join(f"{type(err).__name__}: {err}".split())
-        raise DatasetError(f"{where}: Minari could not load it ({reason})") from err
+        target = minari.storage.get_dataset_path(dataset_id)
+        raise DatasetError(f"{where}: Minari could not load it ({reason}); it would be saved in {target}") from err
     expected, order = _minari_arrays(dataset)
     validate_transitions({"/".join(k) if isinstance(k, tuple) else k: v for k, v in expected.items()}, where)
     replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay
