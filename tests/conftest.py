@@ -20,8 +20,11 @@ def networks():
 @pytest.fixture
 def no_network(monkeypatch):
     """Internet connections fail as they do offline (name lookups and TCP connects);
-    local sockets (multiprocessing) still work. Tests that could reach a hub use it."""
+    local sockets (multiprocessing) still work. Tests that could reach a hub use it.
+    The Hugging Face client's retries (Minari's remote) go on without their waits."""
     import socket
+
+    import huggingface_hub.utils._http as hf_http
 
     def refuse(*args, **kwargs):
         raise OSError("network is unreachable (blocked by the test)")
@@ -36,3 +39,4 @@ def no_network(monkeypatch):
     monkeypatch.setattr(socket, "getaddrinfo", refuse)
     monkeypatch.setattr(socket, "create_connection", refuse)
     monkeypatch.setattr(socket.socket, "connect", connect)
+    monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)

@@ -79,13 +79,13 @@ def test_minari_train_and_eval(tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv,message",
     [
-        (["train", "ogbench:cube-single-play-singletask-v0"], "does not exist"),
+        (["train", "ogbench:cube-single-play-singletask-v0"], "cube-single-play-v0.npz is missing and its download"),
         (["train", "nonsense"], "unknown dataset 'nonsense'"),
         (["eval", "/nonexistent/run"], "not a run directory"),
         (["info", "minari:nobody/none-v0"], "minari:nobody/none-v0"),
     ],
 )
-def test_bad_input_gives_one_line_errors(argv, message, tmp_path, capsys):
+def test_bad_input_gives_one_line_errors(argv, message, tmp_path, capsys, no_network):
     assert main([*argv, "--data-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("torchrl-pql: error:") and message in err and "\n" not in err

@@ -322,13 +322,11 @@ def test_npz_without_val_trains_without_validation(ogbench_file, tmp_path):
 def test_minari_remote_clients_construct_and_fail_only_on_the_connection(tmp_path, monkeypatch, no_network):
     """Minari's hf and gcs extras are installed: the remote clients construct, and an
     uncached id fails on the connection alone, in one line (no ImportError)."""
-    import huggingface_hub.utils._http as hf_http
     from minari.storage.remotes import get_cloud_storage
 
     assert type(get_cloud_storage("hf://farama-minari")).__name__ == "HuggingFaceStorage"
     assert type(get_cloud_storage("gcp://minari-datasets")).__name__ == "GCPStorage"
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
-    monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)  # the hub's retries, without the waits
     with pytest.raises(DatasetError) as info:
         load_minari("D4RL/pen/human-v2", root=tmp_path / "torchrl")
     message = str(info.value)

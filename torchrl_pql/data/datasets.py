@@ -491,12 +491,18 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     local = dataset_id in minari.list_local_datasets()
     if not local and not download:
         raise DatasetError(f"{where}: not in the local Minari cache ({minari.storage.get_dataset_path()})")
+    from huggingface_hub.utils import logging as hub_logging  # Minari's remote client
+
+    level = hub_logging.get_verbosity()
+    hub_logging.set_verbosity_error()  # its per-retry warnings would precede our one-line error
     try:
         dataset = minari.load_dataset(dataset_id, download=not local)
     except Exception as err:  # minari raises several types for unknown or unreachable ids
         reason = " ".join(f"{type(err).__name__}: {err}".split())
         target = minari.storage.get_dataset_path(dataset_id)
         raise DatasetError(f"{where}: Minari could not load it ({reason}); it would be saved in {target}") from err
+    finally:
+        hub_logging.set_verbosity(level)
     expected, order = _minari_arrays(dataset)
     validate_transitions({"/".join(k) if isinstance(k, tuple) else k: v for k, v in expected.items()}, where)
     replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay
