@@ -289,6 +289,13 @@ def test_ogbench_download_uses_ogbench_s_downloader(antmaze_files, tmp_path, mon
     assert data.name == "ogbench:antmaze-large-navigate-singletask-task1-v0" and data.data.shape[0] == 2 * 59
     load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)  # cached: no second download
     assert len(asked) == 2
+    # Only the -val.npz missing: OGBench's downloader asks for it alone; offline, training goes on without it.
+    (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").unlink()
+    load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    assert asked[2:] == ["https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0-val.npz"]
+    (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").unlink()
+    monkeypatch.setattr(urllib.request, "urlopen", lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
+    assert "validation   none" in load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path).summary()
 
 
 def test_antmaze_by_name_relabels_like_ogbench(antmaze_files, tmp_path, no_network):

@@ -251,7 +251,8 @@ def _val_path(path: pathlib.Path) -> pathlib.Path:
 
 def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
     """``<root>/<dataset>.npz`` and its ``-val.npz``, fetched by OGBench's own downloader
-    (``ogbench.download_datasets``, what ``make_env_and_datasets`` calls) when missing.
+    (``ogbench.download_datasets``, what ``make_env_and_datasets`` calls) when either is
+    missing; a present training file is used even if its ``-val.npz`` cannot be fetched.
     A failed download is one line naming the file, where it would be saved and, for the
     manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
     import http.client
@@ -261,14 +262,14 @@ def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
     from ogbench.utils import DATASET_URL
 
     path = root / f"{name.dataset}.npz"
-    if path.exists():
+    if path.exists() and _val_path(path).exists():
         return path
     try:
         ogbench.download_datasets([name.dataset], dataset_dir=str(root))
     except (urllib.error.URLError, http.client.HTTPException, OSError) as err:
         for partial in root.glob(f"{name.dataset}*.npz.tmp"):  # what the downloader leaves behind
             partial.unlink()
-        if not path.exists():
+        if not path.exists():  # (a training file without its -val.npz trains without validation data)
             hint = ""
             if name.type == "play" and name.env in ENVS:
                 hint = f"; or make it here with `torchrl-pql generate {name.env} --data-dir {root.parent}`"
