@@ -15,3 +15,28 @@ def batch():
 def networks():
     torch.manual_seed(0)
     return make_pql_networks(OBS, ACT, hidden_sizes=[32, 32])
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Internet connections fail as they do offline (name lookups and TCP connects);
+    local sockets (multiprocessing) still work. Tests that could reach a hub use it.
+    The Hugging Face client's retries (Minari's remote) go on without their waits."""
+    import socket
+
+    import huggingface_hub.utils._http as hf_http
+
+    def refuse(*args, **kwargs):
+        raise OSError("network is unreachable (blocked by the test)")
+
+    real_connect = socket.socket.connect
+
+    def connect(self, address):
+        if self.family in (socket.AF_INET, socket.AF_INET6):
+            refuse()
+        return real_connect(self, address)
+
+    monkeypatch.setattr(socket, "getaddrinfo", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    monkeypatch.setattr(socket.socket, "connect", connect)
+    monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)

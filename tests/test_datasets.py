@@ -53,7 +53,7 @@ def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
     assert batch.shape == (64,) and ("next", "terminated") in batch.keys(True)
 
 
-def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path):
+def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path, no_network):
     target = tmp_path / "ogbench" / "cube-single-play-v0.npz"
     target.parent.mkdir()
     target.symlink_to(ogbench_file)
@@ -61,10 +61,10 @@ def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path):
     data = load_dataset("ogbench:cube-single-play-singletask-task1-v0", data_dir=tmp_path)
     assert data.name.endswith("task1-v0")
     assert load_dataset("ogbench:cube-single-play-singletask-v0", data_dir=tmp_path, task=4).name.endswith("task4-v0")
-    with pytest.raises(DatasetError, match="does not exist"):
-        load_dataset("ogbench:puzzle-3x3-play-singletask-v0", data_dir=tmp_path)
-    with pytest.raises(DatasetError, match="not an OGBench manipulation single-task name"):
-        load_dataset("ogbench:cube-single-play-v0", data_dir=tmp_path)
+    # A dataset name (no `singletask`) means its default task.
+    assert load_dataset("ogbench:cube-single-play-v0", data_dir=tmp_path).name == "ogbench:cube-single-play-singletask-task2-v0"
+    with pytest.raises(DatasetError, match="not an official OGBench state-based dataset"):
+        load_dataset("ogbench:cube-single-play-v1", data_dir=tmp_path)
     with pytest.raises(DatasetError, match="unknown dataset"):
         load_dataset("hopper-medium", data_dir=tmp_path)
 
@@ -181,3 +181,266 @@ def test_data_dir_flag_and_environment_variable(monkeypatch, tmp_path):
     monkeypatch.delenv("TORCHRL_PQL_DATA")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     assert default_data_dir() == tmp_path / "cache" / "torchrl_pql"
+
+
+# ----------------------------------------------------------------------------- OGBench by name
+
+
+@pytest.mark.parametrize(
+    "name,expected",
+    [
+        ("antmaze-large-navigate-singletask-v0", ("antmaze-large-navigate-v0", "antmaze-large-singletask-task1-v0")),
+        ("antmaze-large-navigate-v0", ("antmaze-large-navigate-v0", "antmaze-large-singletask-task1-v0")),
+        ("humanoidmaze-giant-stitch-singletask-task3-v0", ("humanoidmaze-giant-stitch-v0", "humanoidmaze-giant-singletask-task3-v0")),
+        ("antsoccer-arena-navigate-singletask-v0", ("antsoccer-arena-navigate-v0", "antsoccer-arena-singletask-task4-v0")),
+        ("antmaze-teleport-explore-singletask-task5-v0", ("antmaze-teleport-explore-v0", "antmaze-teleport-singletask-task5-v0")),
+        ("cube-quadruple-noisy-singletask-v0", ("cube-quadruple-noisy-v0", "cube-quadruple-singletask-task2-v0")),
+        ("puzzle-4x6-play-singletask-v0", ("puzzle-4x6-play-v0", "puzzle-4x6-singletask-task2-v0")),
+    ],
+)
+def test_ogbench_names_resolve_like_ogbench(name, expected):
+    from torchrl_pql.data.datasets import parse_ogbench_name
+
+    parsed = parse_ogbench_name(name)
+    assert (parsed.dataset, parsed.env_id) == expected
+
+
+@pytest.mark.parametrize(
+    "name,match",
+    [
+        ("antmaze-giant-explore-singletask-v0", "OGBench has no 'explore' dataset of antmaze-giant"),
+        ("visual-cube-single-play-singletask-v0", "not an official OGBench state-based dataset"),
+        ("cube-single-play-singletask-task6-v0", "task must be 1 to 5, got 6"),
+        ("hopper-medium-v2", "not an official OGBench state-based dataset"),
+    ],
+)
+def test_bad_ogbench_names_are_one_line(name, match):
+    from torchrl_pql.data.datasets import parse_ogbench_name
+
+    with pytest.raises(DatasetError, match=match) as info:
+        parse_ogbench_name(name)
+    assert "\n" not in str(info.value)
+
+
+def test_default_tasks_are_ogbench_s():
+    """Our table of default tasks agrees with OGBench's environments (reward_task_id=0)."""
+    import ogbench
+
+    from torchrl_pql.data.datasets import DEFAULT_TASKS, OGBENCH_DATASETS
+
+    assert set(DEFAULT_TASKS) == set(OGBENCH_DATASETS)
+    for env_name in ("antmaze-large", "humanoidmaze-medium", "antsoccer-arena", "cube-triple", "scene", "puzzle-3x3", "puzzle-4x5"):
+        env = ogbench.make_env_and_datasets(f"{env_name}-{OGBENCH_DATASETS[env_name][0]}-singletask-v0", env_only=True)
+        env.reset(seed=0)
+        assert env.unwrapped.cur_task_id == DEFAULT_TASKS[env_name], env_name
+        env.close()
+
+
+def test_ogbench_download_offline_is_one_line(tmp_path, no_network):
+    with pytest.raises(DatasetError) as info:
+        load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    message = str(info.value)
+    assert "\n" not in message
+    assert "antmaze-large-navigate-v0.npz is missing" in message
+    assert "https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0.npz" in message
+    assert f"saved as {tmp_path / 'ogbench' / 'antmaze-large-navigate-v0.npz'}" in message
+    assert "torchrl-pql generate" not in message  # locomotion data cannot be regenerated
+    with pytest.raises(DatasetError, match=f"or make it here with `torchrl-pql generate cube-double --data-dir {tmp_path}`"):
+        load_dataset("ogbench:cube-double-play-singletask-task3-v0", data_dir=tmp_path)
+    assert not list((tmp_path / "ogbench").glob("*.tmp"))  # no partial download left behind
+
+
+@pytest.fixture(scope="session")
+def antmaze_files(tmp_path_factory):
+    """Random-action antmaze-large episodes in OGBench format under the official name;
+    one state of the training file is moved onto task 1's goal."""
+    import ogbench
+
+    from helpers import write_random_ogbench_locomotion
+
+    root = tmp_path_factory.mktemp("antmaze")
+    train = write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0.npz", "antmaze-large-v0", episodes=2, steps=60)
+    write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0-val.npz", "antmaze-large-v0", episodes=1, steps=60, seed=1)
+    env = ogbench.make_env_and_datasets("antmaze-large-navigate-singletask-task1-v0", env_only=True)
+    env.reset(seed=0)
+    train["qpos"][10, :2] = env.unwrapped.cur_goal_xy
+    np.savez_compressed(root / "antmaze-large-navigate-v0.npz", **train)
+    return root, train
+
+
+def test_ogbench_download_uses_ogbench_s_downloader(antmaze_files, tmp_path, monkeypatch):
+    """Without a network: OGBench's downloader, given our files as the server's answer,
+    saves them under the data directory and they load by name."""
+    import io
+    import urllib.request
+
+    root, _ = antmaze_files
+    asked = []
+
+    def fake_urlopen(url, *args, **kwargs):
+        asked.append(url)
+        response = io.BytesIO((root / url.rsplit("/", 1)[1]).read_bytes())
+        response.length = len(response.getvalue())
+        return response
+
+    monkeypatch.setattr(urllib.request, "urlopen", fake_urlopen)
+    data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    assert asked == [f"https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0{s}.npz" for s in ("", "-val")]
+    assert (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").exists()
+    assert data.name == "ogbench:antmaze-large-navigate-singletask-task1-v0" and data.data.shape[0] == 2 * 59
+    load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)  # cached: no second download
+    assert len(asked) == 2
+    # Only the -val.npz missing: OGBench's downloader asks for it alone; offline, training goes on without it.
+    (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").unlink()
+    load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    assert asked[2:] == ["https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0-val.npz"]
+    (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").unlink()
+    monkeypatch.setattr(urllib.request, "urlopen", lambda *a, **k: (_ for _ in ()).throw(OSError("offline")))
+    assert "validation   none" in load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path).summary()
+
+
+def test_antmaze_by_name_relabels_like_ogbench(antmaze_files, tmp_path, no_network):
+    import shutil
+
+    root, train = antmaze_files
+    shutil.copytree(root, tmp_path / "ogbench")
+    data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
+    td = data.data
+    assert td.shape[0] == 2 * 59 and data.observation_dim == 29 and data.action_dim == 8
+    # Reward and mask of the state before the action (OGBench 1.2): only row 10 is on the goal.
+    reward = td["next", "reward"].squeeze(-1)
+    assert reward[10] == 0 and (reward[torch.arange(len(reward)) != 10] == -1).all()
+    assert torch.equal(td["next", "terminated"].squeeze(-1), reward == 0)
+    np.testing.assert_array_equal(td["observation"][:59].numpy(), train["observations"][:59])
+    np.testing.assert_array_equal(td["action"][:59].numpy(), np.clip(train["actions"][:59], -1 + 1e-5, 1 - 1e-5))
+    assert "validation   59 transitions" in data.summary()
+
+
+def test_npz_without_val_trains_without_validation(ogbench_file, tmp_path):
+    path = tmp_path / "cube-single-noval.npz"
+    path.write_bytes(ogbench_file.read_bytes())
+    data = load_dataset(str(path))
+    assert data.validation is None and data.data.shape[0] == 2000
+    assert f"validation   none: {tmp_path / 'cube-single-noval-val.npz'} is missing, training without validation data" in data.summary()
+
+
+# ----------------------------------------------------------------------------- Minari remotes and D4RL families
+
+
+def test_minari_remote_clients_construct_and_fail_only_on_the_connection(tmp_path, monkeypatch, no_network):
+    """Minari's hf and gcs extras are installed: the remote clients construct, and an
+    uncached id fails on the connection alone, in one line (no ImportError)."""
+    from minari.storage.remotes import get_cloud_storage
+
+    assert type(get_cloud_storage("hf://farama-minari")).__name__ == "HuggingFaceStorage"
+    assert type(get_cloud_storage("gcp://minari-datasets")).__name__ == "GCPStorage"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
+    with pytest.raises(DatasetError) as info:
+        load_minari("D4RL/pen/human-v2", root=tmp_path / "torchrl")
+    message = str(info.value)
+    assert message.startswith("minari:D4RL/pen/human-v2: Minari could not load it (") and "\n" not in message
+    assert "ConnectError" in message and "network is unreachable" in message
+    assert message.endswith(f"it would be saved in {tmp_path / 'empty' / 'D4RL' / 'pen' / 'human-v2'}")
+    assert "ImportError" not in message and "not installed" not in message
+
+
+# Each family on a dataset made here with minari.DataCollector on the real environment.
+FAMILIES = {
+    "hopper": ("pqltest/hopper/random-v0", "Hopper-v5", 11, None),
+    "pen": ("pqltest/pen/random-v0", "AdroitHandPen-v1", 45, None),
+    "antmaze": ("pqltest/antmaze/random-v0", "AntMaze_UMaze-v5", 109, (("observation",), ("achieved_goal",), ("desired_goal",))),
+}
+
+
+@pytest.fixture(scope="session")
+def minari_families(minari_dataset):
+    from helpers import create_minari_env_dataset
+
+    _, root = minari_dataset  # the same MINARI_DATASETS_PATH as the Pendulum dataset
+    return {family: create_minari_env_dataset(root / "datasets", dataset_id, env_id, episodes=3, steps=25)
+            for family, (dataset_id, env_id, _, _) in FAMILIES.items()}, root
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_minari_family_round_trip(minari_families, family):
+    from torchrl_pql.data.datasets import observation_order
+    from torchrl_pql.evaluate import make_torchrl_env
+
+    datasets, root = minari_families
+    dataset_id, env_id, obs_dim, keys = FAMILIES[family]
+    data = load_minari(dataset_id, root=root / "torchrl", download=False)
+    td, episodes = data.data, sorted(datasets[family].iterate_episodes(), key=lambda e: e.id)
+    assert data.observation_dim == obs_dim and data.observation_keys == keys
+
+    def flat(observations):
+        return np.concatenate([np.asarray(observations[k[0]] if k else observations) for k in observation_order(observations)], -1)
+
+    obs = np.concatenate([flat(e.observations)[:-1] for e in episodes]).astype(np.float32)
+    next_obs = np.concatenate([flat(e.observations)[1:] for e in episodes]).astype(np.float32)
+    assert np.abs(obs).sum() > 0  # not torchrl 0.15's zeros
+    np.testing.assert_array_equal(td["observation"].numpy(), obs)
+    np.testing.assert_array_equal(td["next", "observation"].numpy(), next_obs)
+    space = datasets[family].spec.action_space
+    actions = np.concatenate([e.actions for e in episodes])
+    np.testing.assert_allclose(td["action"].numpy(), np.clip(2 * (actions - space.low) / (space.high - space.low) - 1, -1 + 1e-5, 1 - 1e-5), atol=1e-6)
+    np.testing.assert_allclose(td["next", "reward"].squeeze(-1).numpy(), np.concatenate([e.rewards for e in episodes]).astype(np.float32))
+    np.testing.assert_array_equal(td["next", "terminated"].squeeze(-1).numpy(), np.concatenate([e.terminations for e in episodes]))
+    ends = np.cumsum([len(e.actions) for e in episodes]) - 1
+    np.testing.assert_array_equal(np.nonzero(td["next", "done"].squeeze(-1).numpy())[0], ends)
+    np.testing.assert_array_equal(td["episode"].numpy(), np.repeat([e.id for e in episodes], [len(e.actions) for e in episodes]))
+    # The evaluation environment is recovered (gymnasium-robotics for Adroit and AntMaze)
+    # and its observation is flattened in the dataset's order.
+    env, max_steps = make_torchrl_env(data, seed=0)
+    assert max_steps == 25 and env.observation_spec["observation"].shape == (obs_dim,)
+    if keys is not None:
+        from tensordict import TensorDict
+
+        raw, _ = data.make_env().reset(seed=3)
+        concatenated = env.transform[-1](TensorDict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in raw.items()}))
+        np.testing.assert_array_equal(concatenated["observation"].numpy(), flat(raw).astype(np.float32))
+        assert "a dict, flattened in the order observation, achieved_goal, desired_goal" in data.summary()
+
+
+@pytest.mark.parametrize("family", list(FAMILIES))
+def test_minari_family_trains_and_evaluates_through_the_cli(minari_families, family, tmp_path, capsys):
+    import json
+
+    from torchrl_pql.cli import main
+
+    _, root = minari_families
+    dataset_id = FAMILIES[family][0]
+    run = tmp_path / "run"
+    args = ["train", f"minari:{dataset_id}", "--data-dir", str(root / "cli"), "--run-dir", str(run), "--hidden-sizes", "16", "16",
+            "--batch-size", "32", "--log-interval", "2", "--no-progress", "--steps", "2", "--eval-interval", "2", "--eval-episodes", "1"]
+    assert main(args) == 0
+    assert "eval return" in capsys.readouterr().out
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(root / "cli")]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["step"] == 2 and 1 <= result["episode_length"] <= 25 and np.isfinite(result["return"])
+
+
+@pytest.mark.slow
+def test_antmaze_by_name_trains_and_evaluates_through_the_cli(antmaze_files, tmp_path, capsys, no_network):
+    """`torchrl-pql train ogbench:antmaze-large-navigate-singletask-v0` on a file under the
+    official name: FQL's antmaze preset, a few steps, one episode on the real environment."""
+    import json
+    import shutil
+
+    from torchrl_pql.cli import main
+
+    root, _ = antmaze_files
+    shutil.copytree(root, tmp_path / "ogbench")
+    run = tmp_path / "run"
+    args = ["train", "ogbench:antmaze-large-navigate-singletask-v0", "--data-dir", str(tmp_path), "--run-dir", str(run),
+            "--hidden-sizes", "16", "16", "--batch-size", "32", "--log-interval", "2", "--no-progress", "--steps", "2",
+            "--eval-interval", "2", "--eval-episodes", "1"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "dataset      ogbench:antmaze-large-navigate-singletask-task1-v0" in out and "eval success" in out
+    config = json.loads((run / "config.json").read_text())
+    assert config["loss"]["alpha"] == 10.0 and config["loss"]["q_aggregation"] == "min" and config["loss"]["gamma"] == 0.99
+    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(tmp_path)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episode_length"] == 1000 and result["success"] in (0.0, 100.0)
+    assert main(["info", "ogbench:antmaze-large-navigate-v0", "--data-dir", str(tmp_path)]) == 0
+    assert "validation   59 transitions" in capsys.readouterr().out
