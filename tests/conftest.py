@@ -1,4 +1,6 @@
 """Fixtures; helpers live in tests/helpers.py."""
+import os
+
 import pytest
 import torch
 
@@ -40,3 +42,15 @@ def no_network(monkeypatch):
     monkeypatch.setattr(socket, "create_connection", refuse)
     monkeypatch.setattr(socket.socket, "connect", connect)
     monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)
+
+
+ISOLATED = ("WANDB_MODE", "MINARI_DATASETS_PATH")
+
+
+@pytest.fixture(autouse=True)
+def environment_does_not_leak():
+    """A test may set these only through monkeypatch: the next test sees what this one saw."""
+    before = {key: os.environ.get(key) for key in ISOLATED}
+    yield
+    after = {key: os.environ.get(key) for key in ISOLATED}
+    assert after == before, f"the test changed the process environment: {before} -> {after}"

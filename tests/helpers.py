@@ -43,25 +43,41 @@ def synthetic_dataset(n=512, obs=OBS, act=ACT, seed=0, reward=None):
     )
 
 
+import contextlib
+import os
+
+
+@contextlib.contextmanager
+def minari_datasets_path(path):
+    """``MINARI_DATASETS_PATH`` set to ``path`` inside the block only (Minari reads the variable)."""
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+
+
 def create_minari_dataset(datasets_path, dataset_id, *, episodes, steps, **create_kwargs):
     """A Minari dataset of uniform-random Pendulum episodes (action bounds [-2, 2]),
-    made with minari.DataCollector in ``datasets_path`` (set as MINARI_DATASETS_PATH)."""
-    import os
-
+    made with minari.DataCollector in ``datasets_path`` (MINARI_DATASETS_PATH while it is made)."""
     import gymnasium as gym
     import minari
     import numpy as np
 
-    os.environ["MINARI_DATASETS_PATH"] = str(datasets_path)
-    env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=steps))
-    rng = np.random.default_rng(0)
-    for episode in range(episodes):
-        env.reset(seed=episode)
-        for _ in range(steps):
-            *_, terminated, truncated, _ = env.step(rng.uniform(-2, 2, size=1).astype(np.float32))
-            if terminated or truncated:
-                break
-    return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random", **create_kwargs)
+    with minari_datasets_path(datasets_path):
+        env = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=steps))
+        rng = np.random.default_rng(0)
+        for episode in range(episodes):
+            env.reset(seed=episode)
+            for _ in range(steps):
+                *_, terminated, truncated, _ = env.step(rng.uniform(-2, 2, size=1).astype(np.float32))
+                if terminated or truncated:
+                    break
+        return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random", **create_kwargs)
 
 
 def write_random_ogbench_locomotion(path, env_id, *, episodes, steps, seed=0):
@@ -94,19 +110,17 @@ def write_random_ogbench_locomotion(path, env_id, *, episodes, steps, seed=0):
 def create_minari_env_dataset(datasets_path, dataset_id, env_id, *, episodes, steps, seed=0):
     """A Minari dataset of uniform-random episodes on a real environment (Hopper,
     AdroitHandPen, AntMaze), made with minari.DataCollector in ``datasets_path``."""
-    import os
-
     import gymnasium as gym
     import gymnasium_robotics  # noqa: F401  (registers Adroit and AntMaze)
     import minari
 
-    os.environ["MINARI_DATASETS_PATH"] = str(datasets_path)
-    env = minari.DataCollector(gym.make(env_id, max_episode_steps=steps))
-    env.action_space.seed(seed)
-    for episode in range(episodes):
-        env.reset(seed=seed * 1000 + episode)
-        while True:
-            *_, terminated, truncated, _ = env.step(env.action_space.sample())
-            if terminated or truncated:
-                break
-    return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random")
+    with minari_datasets_path(datasets_path):
+        env = minari.DataCollector(gym.make(env_id, max_episode_steps=steps))
+        env.action_space.seed(seed)
+        for episode in range(episodes):
+            env.reset(seed=seed * 1000 + episode)
+            while True:
+                *_, terminated, truncated, _ = env.step(env.action_space.sample())
+                if terminated or truncated:
+                    break
+        return env.create_dataset(dataset_id=dataset_id, algorithm_name="uniform random")

@@ -61,7 +61,8 @@ def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
     assert "metrics" in capsys.readouterr().out
 
 
-def test_minari_train_and_eval(tmp_path, capsys):
+def test_minari_train_and_eval(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     create_minari_dataset(
         tmp_path / "minari", "pqlcli/pendulum/random-v0", episodes=4, steps=30, ref_min_score=-300.0, ref_max_score=-100.0
     )

@@ -20,6 +20,7 @@ def ogbench_file(tmp_path_factory):
     return generate_dataset("cube-single", out, episodes=2, seed=0, workers=1, progress=False)
 
 
+@pytest.mark.slow
 def test_generation_is_seeded_and_reproducible(ogbench_file, tmp_path):
     again = generate_dataset("cube-single", tmp_path, episodes=2, seed=0, workers=2, progress=False)
     a, b = np.load(ogbench_file), np.load(again)
@@ -53,6 +54,29 @@ def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
     assert batch.shape == (64,) and ("next", "terminated") in batch.keys(True)
 
 
+def test_ogbench_relabelling_marks_the_task_successes(ogbench_file, tmp_path):
+    """Rows where the cube sits at task 2's target get reward 0 and terminated; all others -1."""
+    import shutil
+
+    import ogbench
+
+    env = ogbench.make_env_and_datasets("cube-single-play-singletask-task2-v0", env_only=True)
+    env.reset()
+    target = env.unwrapped._data.mocap_pos.copy()[0]
+    arrays = dict(np.load(ogbench_file))
+    rows = np.arange(300, 340)
+    arrays["qpos"][rows, 14:17] = target  # the cube's position (OGBench's qpos layout)
+    path = tmp_path / ogbench_file.name
+    np.savez(path, **arrays)
+    shutil.copy(str(ogbench_file).replace(".npz", "-val.npz"), str(path).replace(".npz", "-val.npz"))
+    td = load_dataset(str(path)).data
+    success = torch.zeros(td.shape[0], dtype=torch.bool)
+    success[torch.as_tensor(rows)] = True
+    torch.testing.assert_close(td["next", "reward"].squeeze(-1), success.float() - 1)
+    assert torch.equal(td["next", "terminated"].squeeze(-1), success)
+
+
+@pytest.mark.slow
 def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path, no_network):
     target = tmp_path / "ogbench" / "cube-single-play-v0.npz"
     target.parent.mkdir()
@@ -126,11 +150,18 @@ def test_truncated_ogbench_file(ogbench_file, tmp_path):
 
 
 @pytest.fixture(scope="session")
-def minari_dataset(tmp_path_factory):
+def minari_made(tmp_path_factory):
     """A Minari dataset created here with minari.DataCollector (action bounds [-2, 2])."""
     root = tmp_path_factory.mktemp("minari")
     dataset = create_minari_dataset(root / "datasets", "pqltest/pendulum/random-v0", episodes=3, steps=40)
     return dataset, root
+
+
+@pytest.fixture
+def minari_dataset(minari_made, monkeypatch):
+    """The Minari dataset made once, with MINARI_DATASETS_PATH pointing at it for this test only."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_made[1] / "datasets"))
+    return minari_made
 
 
 def test_torchrl_015_minari_bug_is_real(minari_dataset, tmp_path):
@@ -222,6 +253,7 @@ def test_bad_ogbench_names_are_one_line(name, match):
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.slow
 def test_default_tasks_are_ogbench_s():
     """Our table of default tasks agrees with OGBench's environments (reward_task_id=0)."""
     import ogbench
@@ -353,12 +385,18 @@ FAMILIES = {
 
 
 @pytest.fixture(scope="session")
-def minari_families(minari_dataset):
+def minari_families_made(minari_made):
     from helpers import create_minari_env_dataset
 
-    _, root = minari_dataset  # the same MINARI_DATASETS_PATH as the Pendulum dataset
+    _, root = minari_made  # the same MINARI_DATASETS_PATH as the Pendulum dataset
     return {family: create_minari_env_dataset(root / "datasets", dataset_id, env_id, episodes=3, steps=25)
             for family, (dataset_id, env_id, _, _) in FAMILIES.items()}, root
+
+
+@pytest.fixture
+def minari_families(minari_families_made, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_families_made[1] / "datasets"))
+    return minari_families_made
 
 
 @pytest.mark.parametrize("family", list(FAMILIES))
@@ -401,6 +439,7 @@ def test_minari_family_round_trip(minari_families, family):
         assert "a dict, flattened in the order observation, achieved_goal, desired_goal" in data.summary()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("family", list(FAMILIES))
 def test_minari_family_trains_and_evaluates_through_the_cli(minari_families, family, tmp_path, capsys):
     import json

@@ -29,6 +29,7 @@ class CountingEvaluator:
         pass
 
 
+@pytest.mark.slow
 def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_runs(tmp_path):
     from torchrl.trainers import EvaluatorHook
 
@@ -61,6 +62,7 @@ def test_keep_best_keeps_the_best_evaluated_checkpoint(tmp_path):
     assert rotation.best().name.endswith("2")
 
 
+@pytest.mark.slow
 def test_torchrls_rotation_alone_fails_on_a_truncated_newest_checkpoint(tmp_path):
     from torchrl.checkpoint import CheckpointError
 

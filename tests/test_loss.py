@@ -276,6 +276,7 @@ def test_batch_dims_beyond_one(networks, time):
         torch.testing.assert_close(out[key].reshape(-1), reference[key], msg=key)
 
 
+@pytest.mark.slow
 def test_torch_compile_matches_eager(networks, batch, monkeypatch):
     # With the MLP fast path the whole loss, JVP included, compiles (forward-mode AD would not:
     # inductor in torch 2.13 fails on it through nn.Linear, so the generic path runs eagerly).
@@ -327,6 +328,7 @@ def test_jacobian_batch_fraction_uses_the_first_rows(networks, batch):
     assert all(p.grad is not None for p in loss.flow_policy_params.values(True, True) if p.ndim == 2)
 
 
+@pytest.mark.slow
 def test_jacobian_batch_fraction_is_unbiased(networks):
     # Over random batch orders (a replay buffer's), the sub-batch estimate's mean
     # equals the full-batch estimate's: a z-test on the difference of the means.

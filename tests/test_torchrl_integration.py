@@ -1,4 +1,5 @@
 """PQLLoss inside TorchRL's own machinery: replay buffers, FQLTrainer, Hydra configs."""
+import pytest
 import torch
 from hydra import compose, initialize
 from hydra.utils import instantiate
@@ -85,6 +86,7 @@ def test_config_defaults_are_the_papers():
     assert loss.jacobian_regularizer.weight == 0.015 and loss.jacobian_regularizer.time == "uniform"
 
 
+@pytest.mark.slow
 def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
     # What any TorchRL user writes: the dataset from torchrl's registry, torchrl's modules and
     # FQLTrainer; of torchrl_pql only the import (which registers "ogbench") and PQLLoss.

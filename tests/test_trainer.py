@@ -115,6 +115,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-000000000010"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("weight", [0.015, 1.0, 10.0])
 def test_large_jacobian_weights_stay_finite(tmp_path, weight):
     metrics = train(config(tmp_path, steps=300, jacobian_weight=weight, log_interval=50, lr=1e-3), synthetic_dataset())
@@ -145,6 +146,7 @@ def wait_for(path, timeout=120):
         time.sleep(0.1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signals_write_a_checkpoint(tmp_path, sig):
     script = (
@@ -217,6 +219,7 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
     assert [r["loss_flow"] for r in fallback["train"]] == [r["loss_flow"] for r in eager["train"]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["default", "reduce-overhead"])  # CUDA graphs are skipped on CPU
 def test_compiled_training_runs(tmp_path, mode):
     messages = []
@@ -226,6 +229,7 @@ def test_compiled_training_runs(tmp_path, mode):
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not torch.set_flush_denormal(False), reason="this CPU cannot flush denormals")
 def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
     # torch's threads copy the setting when they start: set first, it covers all of them.
