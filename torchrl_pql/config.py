@@ -114,6 +114,10 @@ class DataConfig:
     task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
     batch_size: int = arg(256, "transitions per gradient step")
     data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
+    balanced_sampling: bool = arg(False, "online phase: half of each batch offline, half online (FQL's balanced_sampling); "
+                                  "off: uniform over offline plus online transitions")
+    anneal_steps: int = arg(0, "balanced sampling: the offline half decays linearly to 0 over this many online steps "
+                            "(torchrl's OfflineToOnlineAnnealHook; 0: fixed, as in FQL)")
 
 
 @dataclass
@@ -137,9 +141,11 @@ class LoggerConfig:
 
 @dataclass
 class TrainerConfig:
-    """The run: torchrl's ``FQLTrainer`` with PQL's hooks."""
+    """The run: torchrl's ``OfflineToOnlineTrainer`` (``FQLTrainer``'s base) with PQL's hooks."""
 
     steps: int = arg(1_000_000, "gradient steps (offline)")
+    online_steps: int = arg(0, "then online fine-tuning: environment steps through a torchrl collector, "
+                            "one gradient step each (FQL's online_steps; 0: offline only)")
     seed: int = arg(0, "seed of torch, NumPy and Python")
     device: str = arg("cpu", "torch device")
     tau: float = arg(0.005, "target critic Polyak rate")
@@ -212,8 +218,12 @@ def validate(cfg: PQLConfig) -> None:
     for path in positive:
         if get(cfg, path) < 1:
             raise ValueError(f"config: {path} must be positive, got {get(cfg, path)}")
-    if cfg.eval.episodes < 0:
-        raise ValueError(f"config: eval.episodes must be >= 0, got {cfg.eval.episodes}")
+    for path in ("eval.episodes", "trainer.online_steps", "data.anneal_steps"):
+        if get(cfg, path) < 0:
+            raise ValueError(f"config: {path} must be >= 0, got {get(cfg, path)}")
+    if cfg.data.anneal_steps and not cfg.data.balanced_sampling:
+        raise ValueError(f"config: data.anneal_steps ({cfg.data.anneal_steps}) anneals balanced sampling: "
+                         "set data.balanced_sampling=true or data.anneal_steps=0")
     if not 0 < cfg.loss.gamma <= 1 or not 0 < cfg.trainer.tau <= 1:
         raise ValueError(f"config: loss.gamma and trainer.tau must be in (0, 1], got {cfg.loss.gamma}, {cfg.trainer.tau}")
     if cfg.optim.lr <= 0:

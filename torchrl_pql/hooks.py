@@ -68,8 +68,8 @@ class GuardedOptimizationStepper(OptimizationStepper):
 
 
 class TrainLog(TrainerHookBase):
-    """Every ``interval`` steps: a row of steps/s, gradient norm and the loss
-    outputs' means, to the logger (``train/<key>``) and the run's history; the
+    """Every ``interval`` steps: a row of steps/s, gradient norm, the loss
+    outputs' means and (online) the environment steps collected, to the logger (``train/<key>``) and the run's history; the
     progress bar every step. The history is checkpointed with the run."""
 
     def __init__(self, trainer, *, interval: int, total: int, progress: bool, logger=None) -> None:
@@ -91,6 +91,8 @@ class TrainLog(TrainerHookBase):
             return
         start, first = self._window
         row = {"step": step, "steps_per_s": (step - first) / (time.perf_counter() - start)}
+        if self.trainer.collected_frames:
+            row["online_frames"] = self.trainer.collected_frames  # environment steps of the online phase so far
         row.update({key: value.float().mean().item() for key, value in losses.items()})
         self.history["train"].append(row)
         if self.logger is not None:
@@ -124,16 +126,19 @@ class StepEvaluatorHook(EvaluatorHook):
     torchrl's hook runs at ``post_steps`` and counts ``collected_frames``; an
     offline run has neither (``tests/test_trainer.py`` shows it never
     evaluates), so this one runs after each update (``post_optim``, after the
-    target update). It evaluates every ``every_frames`` steps and at the last
-    step, before that step's checkpoint is written. ``synchronous`` evaluations
+    target update). It evaluates every ``every_frames`` steps, at the last
+    step and at the steps in ``also_at`` (the end of the offline phase), before
+    that step's checkpoint is written. ``synchronous`` evaluations
     pause training; otherwise torchrl's Evaluator runs them in its thread and
     results are logged when they arrive (so checkpoints carry no score for
     ``keep_best``). A run stopped by a signal or an error is not evaluated at its
     stop step.
     """
 
-    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print):
+    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print,
+                 also_at: tuple[int, ...] = ()):
         super().__init__(evaluator, every_frames=every_steps)
+        self.milestones = {last_step, *also_at}
         self.last_step, self.synchronous, self.dataset, self.history, self.log = last_step, synchronous, dataset, history, log
 
     def _log_result(self, result) -> None:
@@ -146,7 +151,7 @@ class StepEvaluatorHook(EvaluatorHook):
     def _schedule(self) -> None:
         self._poll()
         step = self._trainer.completed_steps
-        due = step >= self._next_due_frame or (step == self.last_step and self._last_triggered_frame != step)
+        due = step >= self._next_due_frame or (step in self.milestones and self._last_triggered_frame != step)
         if not due or self.evaluator.pending or self._awaiting:
             return
         if self.synchronous:

@@ -1,9 +1,11 @@
-"""PQL through torchrl's ``FQLTrainer``: dataset -> replay buffer -> PQLLoss -> optimizer -> evaluation -> logs.
+"""PQL through torchrl's ``OfflineToOnlineTrainer`` (``FQLTrainer``'s base): dataset -> replay
+buffer -> PQLLoss -> optimizer -> evaluation -> logs, then optionally online fine-tuning
+(collector -> replay buffer, ``torchrl_pql.online``).
 
 The loop, checkpoints (``torchrl.checkpoint``), RNG capture (``GlobalRNGState``,
-CUDA included) and signal handling (``stop_on_signal``) are torchrl's; this module
-builds the pieces from a :class:`~torchrl_pql.config.PQLConfig` and adds PQL's
-stepper and hooks (``torchrl_pql.hooks``).
+CUDA included), signal handling (``stop_on_signal``) and the online phase's collection
+are torchrl's; this module builds the pieces from a :class:`~torchrl_pql.config.PQLConfig`
+and adds PQL's stepper and hooks (``torchrl_pql.hooks``).
 """
 from __future__ import annotations
 
@@ -15,11 +17,11 @@ import warnings
 import torch
 from torchrl.checkpoint import Checkpoint
 from torchrl.objectives import SoftUpdate
-from torchrl.trainers.algorithms import FQLTrainer
+from torchrl.trainers.algorithms import OfflineToOnlineTrainer
 
 from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
 from torchrl_pql.data.datasets import OfflineDataset
-from torchrl_pql.evaluate import make_evaluator
+from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
 from torchrl_pql.hooks import (
     BestCheckpointRotation,
     GuardedOptimizationStepper,
@@ -31,9 +33,9 @@ from torchrl_pql.hooks import (
 )
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
+from torchrl_pql.online import collector_factory, make_replay_buffer
 
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
-NOT_SAVED = ("replay_buffer",)  # the offline dataset is data, not state: never copied into checkpoints
 
 
 def flush_denormals() -> float:
@@ -90,11 +92,15 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
 # ----------------------------------------------------------------------------- the trainer
 
 
-def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> FQLTrainer:
-    """A torchrl ``FQLTrainer`` around PQLLoss, with PQL's hooks, for ``cfg.trainer.steps`` offline steps.
+def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> OfflineToOnlineTrainer:
+    """A torchrl ``OfflineToOnlineTrainer`` around PQLLoss, with PQL's hooks, for
+    ``cfg.trainer.steps`` offline steps, then ``cfg.trainer.online_steps`` online ones.
 
     No gradient clipping (FQL does not clip), Adam/AdamW as configured, the
-    target update after the optimizer step.
+    target update after the optimizer step. It is what torchrl's ``FQLTrainer`` builds
+    (``enable_logging=False``), except that ``FQLTrainer`` 0.15 does not pass
+    ``anneal_frames`` on, so it would always anneal balanced sampling to all-online
+    (FQL keeps it at one half).
     """
     run_dir = pathlib.Path(cfg.trainer.run_dir)
     loss = build_loss(cfg, dataset)
@@ -112,13 +118,21 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> FQLTr
     return trainer
 
 
-def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> FQLTrainer:
-    trainer = FQLTrainer(
+def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> OfflineToOnlineTrainer:
+    online = cfg.trainer.online_steps
+    if online:
+        make_torchrl_env(dataset)[0].close()  # fail now, not after the offline phase, if there is no environment
+    trainer = OfflineToOnlineTrainer(
         loss_module=loss,
         optimizer=optimizer,
-        replay_buffer=dataset.replay_buffer(cfg.data.batch_size, device=cfg.trainer.device),
+        replay_buffer=make_replay_buffer(dataset, online_capacity=online, balanced=cfg.data.balanced_sampling,
+                                         device=cfg.trainer.device),
         target_net_updater=SoftUpdate(loss, tau=cfg.trainer.tau),
         offline_steps=cfg.trainer.steps,
+        collector=collector_factory(dataset, loss.actor_network, device=cfg.trainer.device) if online else None,
+        total_frames=online,
+        anneal_frames=cfg.data.anneal_steps,  # 0 keeps the balanced fraction; uniform sampling has none
+        enable_logging=False,  # as FQLTrainer: TrainLog logs
         batch_size=cfg.data.batch_size,
         clip_grad_norm=False,
         clip_norm=None,
@@ -131,24 +145,24 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> FQLT
         checkpoint_metadata=lambda t: _checkpoint_metadata(t, evaluation),
         auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
     )
-    # FQLTrainer takes no stepper argument in torchrl 0.15; the Trainer runs one when it is set
+    # OfflineToOnlineTrainer takes no stepper argument in torchrl 0.15; the Trainer runs one when it is set
     # (its own default optimizer hook then stays registered but unused).
     trainer.optimization_stepper = GuardedOptimizationStepper()
     trainer.optimization_stepper.register(trainer)
-    train_log = TrainLog(trainer, interval=cfg.logger.interval, total=cfg.trainer.steps, progress=cfg.logger.progress, logger=logger)
+    total = cfg.trainer.steps + online
+    train_log = TrainLog(trainer, interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
     train_log.register(trainer)
     evaluation = None
     if cfg.eval.episodes:
         evaluator = make_evaluator(dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed)
         evaluation = StepEvaluatorHook(
-            evaluator, every_steps=cfg.eval.interval, last_step=cfg.trainer.steps,
+            evaluator, every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
         evaluation.register(trainer)
     if cfg.trainer.compile:
         trainer.register_op("setup", lambda: _warm_up_compiled(trainer, log))
-    checkpoint = trainer.checkpoint  # the trainer registers its components (RNG included) on it
-    checkpoint.save_components = frozenset(set(checkpoint.components) - set(NOT_SAVED))
+    # The checkpoint's "replay_buffer" is the online transitions only (OfflineOnlineReplayBuffer.state_dict).
     trainer.train_log, trainer.evaluation, trainer.rotation = train_log, evaluation, rotation
     return trainer
 
@@ -159,7 +173,7 @@ def _checkpoint_metadata(trainer, evaluation) -> dict:
     return {"step": step, **({"eval_score": score} if score is not None else {})}
 
 
-def _warm_up_compiled(trainer: FQLTrainer, log) -> None:
+def _warm_up_compiled(trainer: OfflineToOnlineTrainer, log) -> None:
     """Compiles the loss (forward and the backward inductor builds lazily) on one batch
     before training, outside the RNG stream and without an optimizer step; if inductor
     cannot build (e.g. no C++ compiler), training goes on eagerly."""
@@ -180,7 +194,8 @@ def _warm_up_compiled(trainer: FQLTrainer, log) -> None:
 
 
 def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:
-    """Trains ``cfg.trainer.steps`` gradient steps through torchrl's FQLTrainer; returns the run's metrics.
+    """Trains ``cfg.trainer.steps`` offline gradient steps, then ``cfg.trainer.online_steps`` online
+    ones (one environment step each), through torchrl's OfflineToOnlineTrainer; returns the run's metrics.
 
     With ``resume``, continues from the run directory's newest readable checkpoint.
     Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and

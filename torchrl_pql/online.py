@@ -1,0 +1,146 @@
+"""FQL's online phase through torchrl: the replay buffer that mixes the offline dataset with
+online transitions, and the collector that gathers them.
+
+After ``trainer.steps`` offline updates, torchrl's ``OfflineToOnlineTrainer`` steps a
+:class:`~torchrl.collectors.Collector` one environment step per gradient step
+(``trainer.online_steps`` of them) and routes each transition to the online part of the
+buffer through torchrl's ``OfflineToOnlineReplayBufferHook``; the loss is the same in both
+phases. FQL's online choices (its ``main.py``):
+
+- exploration is the one-step policy's own input noise: the collector runs the training
+  ``OneStepPolicy``, which draws z ~ N(0, I) per step and clips ``mu(s, z)`` to [-1, 1];
+- ``data.balanced_sampling`` off (FQL's default): one buffer of offline plus online
+  transitions sampled uniformly (:class:`UniformOfflineOnlineReplayBuffer`); on: half of
+  every batch offline, half online (torchrl's ``OfflineToOnlineReplayBuffer`` sampling),
+  optionally annealed to all online over ``data.anneal_steps`` (torchrl's
+  ``OfflineToOnlineAnnealHook``).
+
+Both buffers are checkpointed as the online rows collected so far (:class:`OfflineOnlineReplayBuffer`).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, is_tensor_collection
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
+from torchrl.data.replay_buffers import RandomSampler
+from torchrl.envs.transforms import ActionScaling, Compose
+
+from torchrl_pql.data.datasets import OfflineDataset
+from torchrl_pql.evaluate import make_torchrl_env
+
+
+class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):
+    """torchrl's ``OfflineToOnlineReplayBuffer`` (its sampling unchanged) with checkpoint state:
+    the online rows collected so far and the current offline fraction; never the offline data.
+
+    torchrl's ``OfflineToOnlineReplayBufferHook`` saves the online storage whole: a checkpoint
+    carries its allocated capacity, and restoring it brings that capacity back, so a run
+    resumed with a larger ``trainer.online_steps`` silently loses every transition past the
+    old capacity (``tests/test_online.py`` shows it). Here the rows are saved and re-added to
+    the configured storage; more rows than it holds is an error naming the key.
+    """
+
+    def state_dict(self) -> dict:
+        rows = len(self.online_buffer)
+        state = {"rows": rows, "offline_fraction": self._offline_fraction}
+        if rows:
+            state["online"] = self.online_buffer[:rows]
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        rows, capacity = int(state["rows"]), self.online_buffer.storage.max_size
+        if rows > capacity:
+            raise ValueError(f"config: trainer.online_steps is smaller than the {rows} online transitions "
+                             "the checkpoint holds; resume with at least as many")
+        self.online_buffer.empty()
+        if rows:
+            online = state["online"]  # a dict of tensors once read back from disk
+            self.online_buffer.extend(online if is_tensor_collection(online) else TensorDict(online, batch_size=[rows]))
+        self._offline_fraction = float(state["offline_fraction"])
+
+
+class UniformOfflineOnlineReplayBuffer(OfflineOnlineReplayBuffer):
+    """torchrl's offline/online buffer sampled uniformly over the union of both, as FQL's single
+    replay buffer (the offline dataset plus every online transition) is without
+    ``balanced_sampling``.
+
+    torchrl's draws a fixed share of each batch from each part; here the share follows the
+    sizes (a row is offline with probability ``N_offline / (N_offline + N_online)``), written
+    by hand because torchrl 0.15 has no such mode. The parts stay separate so that a
+    checkpoint holds the online part only (torchrl's ``OfflineToOnlineReplayBufferHook``
+    saves it). With no online rows it samples the offline buffer exactly as an offline run.
+    """
+
+    def __init__(self, offline_dataset, *, online_storage, batch_size: int | None = None) -> None:
+        super().__init__(offline_dataset, online_storage=online_storage, batch_size=batch_size)  # no fraction: unused
+
+    def sample(self, batch_size: int | None = None):
+        batch_size = batch_size or self._batch_size
+        n_offline, n_online = len(self.offline_buffer), len(self.online_buffer)
+        if not n_online:
+            return self.offline_buffer.sample(batch_size)
+        index = torch.randint(n_offline + n_online, (batch_size,))
+        online = index >= n_offline
+        return torch.cat([self.offline_buffer[index[~online]], self.online_buffer[index[online] - n_offline]])
+
+    @property
+    def offline_fraction(self) -> float:
+        """The expected share of offline rows in a batch now."""
+        return len(self.offline_buffer) / len(self)
+
+
+def make_replay_buffer(dataset: OfflineDataset, *, online_capacity: int, balanced: bool,
+                       device: str | torch.device = "cpu") -> OfflineOnlineReplayBuffer:
+    """The dataset (sampled uniformly with replacement) and room for ``online_capacity`` online
+    transitions. The offline rows keep the keys an environment step also has (``episode``
+    dropped), so offline and online rows concatenate into one batch."""
+    data = dataset.data.exclude("episode")
+    offline = ReplayBuffer(storage=LazyTensorStorage(data.shape[0], device=device), sampler=RandomSampler())
+    offline.extend(data)
+    online = LazyTensorStorage(max(online_capacity, 1), device=device)
+    if balanced:
+        return OfflineOnlineReplayBuffer(offline, online_storage=online, offline_fraction=0.5)
+    return UniformOfflineOnlineReplayBuffer(offline, online_storage=online)
+
+
+def make_online_env(dataset: OfflineDataset, *, seed: int):
+    """The dataset's evaluation environment (:func:`~torchrl_pql.evaluate.make_torchrl_env`) with
+    torchrl's ``ActionScaling``: the policy acts in [-1, 1], the env steps in its own bounds, and
+    the transition keeps the [-1, 1] action the offline data has."""
+    env, _ = make_torchrl_env(dataset, seed=seed)
+    transforms = env.transform if isinstance(env.transform, Compose) else [env.transform]
+    if not any(isinstance(t, ActionScaling) for t in transforms):
+        env.append_transform(ActionScaling())
+    return env
+
+
+def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.device = "cpu"):
+    """A factory of the online collector, one frame per batch, for ``OfflineToOnlineTrainer``
+    (which calls it when the online phase starts, or when a checkpoint taken during it is
+    restored). ``policy`` is the training ``OneStepPolicy`` itself, so its weights are the
+    trainer's at every step.
+
+    The environment's seed is drawn from torch's global RNG when the collector is made: a
+    fresh run and a run resumed at the offline/online boundary draw the same one (the
+    restored RNG state); a run resumed during the online phase re-creates the environment
+    with another seed and starts a new episode (a simulator's state is not checkpointed).
+    """
+
+    def make() -> Collector:
+        seed = int(torch.randint(2**31 - 1, ()).item())
+        return Collector(
+            lambda: make_online_env(dataset, seed=seed),
+            policy,
+            frames_per_batch=1,
+            total_frames=-1,  # the trainer stops at trainer.online_steps frames
+            policy_device=device,
+            env_device="cpu",
+            storing_device="cpu",
+            auto_register_policy_transforms=False,  # the policy needs no env transform
+        )
+
+    return make
+
+
+__all__ = ["OfflineOnlineReplayBuffer", "UniformOfflineOnlineReplayBuffer", "make_replay_buffer", "make_online_env", "collector_factory"]
