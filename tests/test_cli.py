@@ -42,6 +42,22 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
     assert result["step"] == 8 and 0 <= result["success"] <= 100
 
 
+@pytest.mark.slow
+def test_online_fine_tuning_after_the_offline_steps(data_dir, tmp_path, capsys):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "online"
+    argv = ["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--threads", "1",
+            "--steps", "4", "--online-steps", "20", "--eval-interval", "1000", "--eval-episodes", "1"]
+    assert main(argv) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert [r["step"] for r in metrics["eval"]] == [4, 24]  # the end of the offline phase and of the run
+    assert metrics["train"][-1]["step"] == 24 and metrics["train"][-1]["online_frames"] == 20
+    assert metrics["config"]["trainer"]["online_steps"] == 20 and metrics["config"]["data"]["balanced_sampling"] is False
+    assert main([*argv, "--balanced-sampling", "--anneal-steps", "10", "--run-dir", str(tmp_path / "balanced")]) == 0
+    assert main([*argv, "--anneal-steps", "10", "--run-dir", str(tmp_path / "bad")]) == 2
+    assert "data.anneal_steps" in capsys.readouterr().err
+
+
 def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
     # `torchrl-pql train` with no dataset: generates (here: reuses the cached file) the
     # quick-start dataset and trains with QUICKSTART's settings, which explicit flags override.

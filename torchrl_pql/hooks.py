@@ -11,7 +11,8 @@ Each has a test of what torchrl does alone (``tests/test_hooks.py``):
 - :class:`BestCheckpointRotation`: ``keep_best`` over the checkpoints that carry
   an evaluation (torchrl's requires the metric on every checkpoint);
 - :func:`restore_latest`: a corrupt or truncated newest checkpoint is named and
-  the previous one is used (torchrl's rotation picks the newest and fails).
+  the previous one is used (torchrl's rotation picks the newest and fails); a
+  checkpoint that does not fit the configuration (:class:`ResumeMismatch`) stops the run.
 """
 from __future__ import annotations
 
@@ -32,6 +33,11 @@ class NonFiniteError(RuntimeError):
 
 class Interrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written."""
+
+
+class ResumeMismatch(ValueError):
+    """A checkpoint that cannot be restored into the run's configuration (it is not damaged:
+    :func:`restore_latest` stops on it instead of trying an older one)."""
 
 
 class GuardedOptimizationStepper(OptimizationStepper):
@@ -222,6 +228,11 @@ def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=pri
                 checkpoint.load(path, components=["rng"])
             return path
         except Exception as err:  # a damaged payload raises many types (OSError, RuntimeError, ValueError, ...)
+            cause = err
+            while cause is not None and not isinstance(cause, ResumeMismatch):
+                cause = cause.__cause__  # torchrl's Checkpoint raises a CheckpointError from the component's error
+            if cause is not None:
+                raise cause from None
             reason = (str(err).splitlines() or [""])[0][:200]
             log(f"warning: checkpoint {path} is corrupt or truncated ({type(err).__name__}: {reason}); trying the previous one")
     return None
@@ -232,6 +243,7 @@ __all__ = [
     "GuardedOptimizationStepper",
     "Interrupted",
     "NonFiniteError",
+    "ResumeMismatch",
     "StepEvaluatorHook",
     "TrainLog",
     "restore_latest",

@@ -28,6 +28,7 @@ from torchrl.envs.transforms import ActionScaling, Compose
 
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_torchrl_env
+from torchrl_pql.hooks import ResumeMismatch
 
 
 class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):
@@ -51,7 +52,7 @@ class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):
     def load_state_dict(self, state: dict) -> None:
         rows, capacity = int(state["rows"]), self.online_buffer.storage.max_size
         if rows > capacity:
-            raise ValueError(f"config: trainer.online_steps is smaller than the {rows} online transitions "
+            raise ResumeMismatch(f"config: trainer.online_steps is smaller than the {rows} online transitions "
                              "the checkpoint holds; resume with at least as many")
         self.online_buffer.empty()
         if rows:
