@@ -95,3 +95,22 @@ def test_torchrls_default_step_writes_nan_into_the_parameters_where_the_stepper_
     trainer.train()
     params = trainer.loss_module.qvalue_network_params.flatten_keys().values()
     assert any(not torch.isfinite(p).all() for p in params)
+
+
+def test_a_resume_evaluates_on_the_interval_it_is_given(tmp_path):
+    from torchrl_pql.trainer import restore_latest
+
+    data = synthetic_dataset()
+
+    def run(steps, every, resume):
+        trainer = make_trainer(config(tmp_path, steps=steps), data)
+        evaluator = CountingEvaluator()
+        StepEvaluatorHook(evaluator, every_steps=every, last_step=steps, synchronous=True, dataset=data,
+                          history=trainer.train_log.history, log=lambda m: None).register(trainer)
+        if resume:
+            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+        trainer.train()
+        return evaluator.steps
+
+    assert run(6, 4, resume=False) == [4, 6]
+    assert run(12, 3, resume=True) == [9, 12]  # torchrl's restored schedule (next due 8) gave [8, 12]

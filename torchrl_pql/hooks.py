@@ -167,7 +167,11 @@ class StepEvaluatorHook(EvaluatorHook):
             self._trigger(step)
 
     def _setup(self) -> None:
-        pass  # nothing to evaluate before the first step
+        # Nothing to evaluate before the first step. The next evaluation follows the configured
+        # interval from the step reached: torchrl's hook restores the next due step of the run
+        # that wrote the checkpoint, so a resume with another eval.interval kept the old one.
+        step = self._trainer.completed_steps
+        self._next_due_frame = (step // self.every_frames + 1) * self.every_frames
 
     def _shutdown(self) -> None:
         try:
@@ -199,6 +203,7 @@ class StepEvaluatorHook(EvaluatorHook):
     def register(self, trainer, name: str = "evaluator_hook") -> None:
         self._trainer = trainer
         trainer.register_module(name, self)
+        trainer.register_op("setup", self._setup)
         trainer.register_op("post_optim", self._schedule)
         trainer.register_op("shutdown", self._shutdown)
 
