@@ -190,3 +190,28 @@ def test_online_settings_are_checked_before_training(tmp_path):
     with pytest.raises(RuntimeError, match="no environment"):  # before the offline phase, not after it
         train(online_config(tmp_path / "noenv", online_steps=10), synthetic_dataset())
     assert not checkpoint_files(tmp_path / "noenv")
+
+
+def test_a_minari_datasets_recovered_environment_acts_in_its_own_bounds(tmp_path, monkeypatch):
+    import math
+
+    from helpers import create_minari_dataset
+    from torchrl_pql.data.datasets import load_minari
+    from torchrl_pql.online import make_online_env
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))  # create_minari_dataset sets it too
+    create_minari_dataset(tmp_path / "datasets", "pqltest/pendulum/online-v0", episodes=2, steps=30)
+    pendulum = load_minari("pqltest/pendulum/online-v0", root=tmp_path / "torchrl", download=False)  # actions in [-2, 2]
+    env = make_online_env(pendulum, seed=0)
+    td = env.reset()
+    cos, sin, speed = td["observation"].tolist()
+    td["action"] = torch.ones(1)  # the policy's +1 is Pendulum's +2 torque (torchrl's ActionScaling)
+    reward = env.step(td)["next", "reward"].item()
+    angle = math.atan2(sin, cos)
+    assert abs(reward + angle**2 + 0.1 * speed**2 + 0.001 * 2**2) < 1e-4  # Pendulum-v1's reward of torque 2
+    env.close()
+
+    trainer = make_trainer(online_config(tmp_path / "run", steps=3, online_steps=20), pendulum)
+    trainer.train()
+    online = trainer.replay_buffer.online_buffer[:]
+    assert len(online) == 20 and online["action"].abs().max() <= 1  # stored in the data's [-1, 1] units
