@@ -11,7 +11,8 @@ Each has a test of what torchrl does alone (``tests/test_hooks.py``):
 - :class:`BestCheckpointRotation`: ``keep_best`` over the checkpoints that carry
   an evaluation (torchrl's requires the metric on every checkpoint);
 - :func:`restore_latest`: a corrupt or truncated newest checkpoint is named and
-  the previous one is used (torchrl's rotation picks the newest and fails).
+  the previous one is used (torchrl's rotation picks the newest and fails); a
+  checkpoint that does not fit the configuration (:class:`ResumeMismatch`) stops the run.
 """
 from __future__ import annotations
 
@@ -32,6 +33,11 @@ class NonFiniteError(RuntimeError):
 
 class Interrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written."""
+
+
+class ResumeMismatch(ValueError):
+    """A checkpoint that cannot be restored into the run's configuration (it is not damaged:
+    :func:`restore_latest` stops on it instead of trying an older one)."""
 
 
 class GuardedOptimizationStepper(OptimizationStepper):
@@ -68,8 +74,8 @@ class GuardedOptimizationStepper(OptimizationStepper):
 
 
 class TrainLog(TrainerHookBase):
-    """Every ``interval`` steps: a row of steps/s, gradient norm and the loss
-    outputs' means, to the logger (``train/<key>``) and the run's history; the
+    """Every ``interval`` steps: a row of steps/s, gradient norm, the loss
+    outputs' means and (online) the environment steps collected, to the logger (``train/<key>``) and the run's history; the
     progress bar every step. The history is checkpointed with the run."""
 
     def __init__(self, trainer, *, interval: int, total: int, progress: bool, logger=None) -> None:
@@ -91,6 +97,8 @@ class TrainLog(TrainerHookBase):
             return
         start, first = self._window
         row = {"step": step, "steps_per_s": (step - first) / (time.perf_counter() - start)}
+        if self.trainer.collected_frames:
+            row["online_frames"] = self.trainer.collected_frames  # environment steps of the online phase so far
         row.update({key: value.float().mean().item() for key, value in losses.items()})
         self.history["train"].append(row)
         if self.logger is not None:
@@ -124,16 +132,19 @@ class StepEvaluatorHook(EvaluatorHook):
     torchrl's hook runs at ``post_steps`` and counts ``collected_frames``; an
     offline run has neither (``tests/test_trainer.py`` shows it never
     evaluates), so this one runs after each update (``post_optim``, after the
-    target update). It evaluates every ``every_frames`` steps and at the last
-    step, before that step's checkpoint is written. ``synchronous`` evaluations
+    target update). It evaluates every ``every_frames`` steps, at the last
+    step and at the steps in ``also_at`` (the end of the offline phase), before
+    that step's checkpoint is written. ``synchronous`` evaluations
     pause training; otherwise torchrl's Evaluator runs them in its thread and
     results are logged when they arrive (so checkpoints carry no score for
     ``keep_best``). A run stopped by a signal or an error is not evaluated at its
     stop step.
     """
 
-    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print):
+    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print,
+                 also_at: tuple[int, ...] = ()):
         super().__init__(evaluator, every_frames=every_steps)
+        self.milestones = {last_step, *also_at}
         self.last_step, self.synchronous, self.dataset, self.history, self.log = last_step, synchronous, dataset, history, log
 
     def _log_result(self, result) -> None:
@@ -146,7 +157,7 @@ class StepEvaluatorHook(EvaluatorHook):
     def _schedule(self) -> None:
         self._poll()
         step = self._trainer.completed_steps
-        due = step >= self._next_due_frame or (step == self.last_step and self._last_triggered_frame != step)
+        due = step >= self._next_due_frame or (step in self.milestones and self._last_triggered_frame != step)
         if not due or self.evaluator.pending or self._awaiting:
             return
         if self.synchronous:
@@ -156,7 +167,11 @@ class StepEvaluatorHook(EvaluatorHook):
             self._trigger(step)
 
     def _setup(self) -> None:
-        pass  # nothing to evaluate before the first step
+        # Nothing to evaluate before the first step. The next evaluation follows the configured
+        # interval from the step reached: torchrl's hook restores the next due step of the run
+        # that wrote the checkpoint, so a resume with another eval.interval kept the old one.
+        step = self._trainer.completed_steps
+        self._next_due_frame = (step // self.every_frames + 1) * self.every_frames
 
     def _shutdown(self) -> None:
         try:
@@ -188,6 +203,7 @@ class StepEvaluatorHook(EvaluatorHook):
     def register(self, trainer, name: str = "evaluator_hook") -> None:
         self._trainer = trainer
         trainer.register_module(name, self)
+        trainer.register_op("setup", self._setup)
         trainer.register_op("post_optim", self._schedule)
         trainer.register_op("shutdown", self._shutdown)
 
@@ -217,6 +233,11 @@ def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=pri
                 checkpoint.load(path, components=["rng"])
             return path
         except Exception as err:  # a damaged payload raises many types (OSError, RuntimeError, ValueError, ...)
+            cause = err
+            while cause is not None and not isinstance(cause, ResumeMismatch):
+                cause = cause.__cause__  # torchrl's Checkpoint raises a CheckpointError from the component's error
+            if cause is not None:
+                raise cause from None
             reason = (str(err).splitlines() or [""])[0][:200]
             log(f"warning: checkpoint {path} is corrupt or truncated ({type(err).__name__}: {reason}); trying the previous one")
     return None
@@ -227,6 +248,7 @@ __all__ = [
     "GuardedOptimizationStepper",
     "Interrupted",
     "NonFiniteError",
+    "ResumeMismatch",
     "StepEvaluatorHook",
     "TrainLog",
     "restore_latest",
