@@ -19,7 +19,6 @@ import argparse
 import datetime
 import json
 import pathlib
-import platform
 import shlex
 import statistics
 import sys
@@ -35,6 +34,7 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
 from torchrl_pql.config import COMPILE_MODES
+from torchrl_pql.study import hardware
 from torchrl_pql.trainer import flush_denormals
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
@@ -271,11 +271,10 @@ def main():
         rows += case
         for r in case:
             print(f"{size:>5} {shape:>11} b{batch:<5} {r['setting']:<36} {r['ms_per_step']:8.1f} ms  {r['steps_per_s']:6.1f}/s  x{r['ratio_to_fql']:.2f}", flush=True)
-    device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else platform.processor() or platform.machine()
     result = {
         "profile": args.profile + ("-compile" if args.compile else "") + ("-jax" if args.jax else "") + ("" if args.device == "cpu" else f"-{args.device}"),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
-        "machine": f"{platform.node()} {device_name}, {torch.get_num_threads()} threads",
+        "machine": f"{hardware(args.device)}, {torch.get_num_threads()} threads",  # by its properties, never its name
         "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
         "command": shlex.join(["python", "benchmarks/speed.py", *sys.argv[1:]]),
         "rounds": args.rounds, "steps": args.steps, "compile": args.compile, "device": args.device,
