@@ -14,7 +14,7 @@ from torchrl_pql.data.datasets import (
 from torchrl_pql.data.generate import generate_dataset
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def ogbench_file(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "ogbench"
     return generate_dataset("cube-single", out, episodes=2, seed=0, workers=1, progress=False)
@@ -149,7 +149,7 @@ def test_truncated_ogbench_file(ogbench_file, tmp_path):
         load_dataset(str(path))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def minari_made(tmp_path_factory):
     """A Minari dataset created here with minari.DataCollector (action bounds [-2, 2])."""
     root = tmp_path_factory.mktemp("minari")
@@ -282,7 +282,7 @@ def test_ogbench_download_offline_is_one_line(tmp_path, no_network):
     assert not list((tmp_path / "ogbench").glob("*.tmp"))  # no partial download left behind
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def antmaze_files(tmp_path_factory):
     """Random-action antmaze-large episodes in OGBench format under the official name;
     one state of the training file is moved onto task 1's goal."""
@@ -384,7 +384,7 @@ FAMILIES = {
 }
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def minari_families_made(minari_made):
     from helpers import create_minari_env_dataset
 

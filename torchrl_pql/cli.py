@@ -173,8 +173,6 @@ def cmd_eval(args) -> int:
     from torchrl_pql.trainer import evaluate_run
 
     run_dir = pathlib.Path(args.run_dir)
-    if not (run_dir / "config.json").is_file():
-        raise CLIError(f"{run_dir} is not a run directory (no config.json)")
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
     result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir)
     print(json.dumps({"run": str(run_dir), **result}, indent=2))

@@ -187,8 +187,11 @@ def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: i
     elif cluster == "local":
         params.update(gpus_per_node=gpus_per_job)
     executor.update_parameters(**params)
-    shares = [[run] for run in todo] if cluster == "slurm" else [todo[i::parallel] for i in range(min(parallel, len(todo)))]
-    if cluster == "debug":
+    if cluster == "slurm":
+        shares = [[run] for run in todo]
+    elif cluster == "local":
+        shares = [todo[i::parallel] for i in range(min(parallel, len(todo)))]
+    else:  # debug
         shares = [todo]
     return executor.map_array(SweepJob(), shares, [sweep] * len(shares))
 
