@@ -10,6 +10,7 @@ from torchrl_pql.data.datasets import (
     load_dataset,
     load_minari,
     normalize_actions,
+    unflagged_ends,
 )
 from torchrl_pql.data.generate import generate_dataset
 
@@ -615,6 +616,8 @@ def test_bad_d4rl_files_are_named(d4rl_file, tmp_path, monkeypatch, key, change,
         load_dataset("d4rl:hopper-medium-replay-v2", data_dir=tmp_path)
     message = str(info.value)
     assert "\n" not in message and message.startswith("d4rl:hopper-medium-replay-v2: hopper_medium_replay-v2.hdf5: ")
+    if key == "actions" and change is not None and "outside" in match:  # read after torchrl stored the file
+        assert message.endswith(f"torchrl's copy of the file is {tmp_path / 'd4rl' / 'hopper-medium-replay-v2'}")
 
 
 def test_d4rl_download_offline_is_one_line(tmp_path, no_network):
@@ -705,6 +708,17 @@ def test_d4rl_unflagged_episode_end_keeps_the_file_s_next_observation(d4rl_file,
     assert "note         1 rows end an episode with no terminal or timeout flag" in data.summary()
     serve_d4rl(monkeypatch, root)  # the unchanged file has no such row
     assert "note" not in load_dataset("d4rl:hopper-medium-replay-v2", data_dir=tmp_path / "unchanged").summary()
+
+
+def test_unflagged_ends_ignore_float_noise_as_fql_does():
+    """FQL's get_dataset joins rows whose observations are within 1e-6 (Euclidean norm)."""
+    obs = np.zeros((4, 3), dtype=np.float32)
+    following = obs.copy()
+    following[1, 0] = 1e-7  # float noise: the same episode
+    following[2, 2] = 1e-3  # a different observation: an unflagged end
+    following[3, 1] = 1.0  # flagged: not counted
+    ends = np.array([False, False, False, True])
+    np.testing.assert_array_equal(unflagged_ends(obs, following, ends), [False, False, True, False])
 
 
 def test_truncated_d4rl_file_is_one_line(d4rl_file, tmp_path, monkeypatch):

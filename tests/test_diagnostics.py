@@ -34,13 +34,15 @@ def test_a_constant_velocity_is_straight_and_moves_the_noise_rigidly():
 
 
 def test_flow_loss_and_action_error_of_a_constant_velocity_by_hand():
-    """u = 0.3 everywhere: the loss at every t is E(0.3 - (a - x0))^2 and the action is x0 + 0.3."""
+    """u = 0.3 everywhere: the loss at every t is E(0.3 - (a - x0))^2 and the action is x0 + 0.3,
+    clipped to the action bounds [-1, 1] as the policy acts."""
     observation, action = _data()
     result = flow_diagnostics(_loss(constant_velocity=True), observation, action, times=(0.0, 0.9), seed=2)
     noise = torch.randn(action.shape, generator=torch.Generator().manual_seed(2))
     expected = (0.3 - (action - noise)).pow(2).mean().item()
     assert result["flow_loss"] == pytest.approx([expected, expected], rel=1e-5)
-    assert result["action_mse"] == pytest.approx((noise + 0.3 - action).pow(2).mean().item(), rel=1e-5)
+    assert ((noise + 0.3).abs() > 1).any()  # the clip matters here
+    assert result["action_mse"] == pytest.approx(((noise + 0.3).clamp(-1, 1) - action).pow(2).mean().item(), rel=1e-5)
 
 
 def test_jacobian_norm_is_the_exact_one_at_the_interpolant():

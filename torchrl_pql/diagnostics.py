@@ -13,8 +13,8 @@ that the regularizer makes the behaviour flow smoother:
   ``straightness_relative`` divides it by ``E ||x_N - x_0||^2``.
 - ``flow_loss``: the flow-matching loss ``E ||u(s, a_t, t) - (a - x0)||^2 / d`` at each
   ``t`` of the grid (FQL's per-coordinate BC loss, unweighted), where the fit is lost;
-  ``action_mse``: ``E ||x_N - a||^2 / d``, the flow's 10-step action against the
-  dataset's (small for a precise policy on near-deterministic demonstrations).
+  ``action_mse``: ``E ||clip(x_N) - a||^2 / d``, the flow's 10-step action (clipped to the
+  action bounds, as the policy acts) against the dataset's (small for a precise policy on near-deterministic demonstrations).
 - ``flow_noise_sensitivity``: ``E ||d x_N / d x_0||_F^2``, how much the flow's
   action moves with its initial noise (``d`` for the identity, 0 for a
   deterministic policy); ``one_step_noise_sensitivity`` is the same for the
@@ -68,7 +68,8 @@ def flow_diagnostics(loss: PQLLoss, observation: torch.Tensor, action: torch.Ten
         result["straightness"] = change.mean().item()
         result["straightness_relative"] = (change.mean() / (x - x0).pow(2).sum(-1).mean()).item()
         result["flow_noise_sensitivity"] = _squared_jacobian_norm(x, x0).mean().item()
-        result["action_mse"] = (x.detach() - action).pow(2).mean().item()
+        # the policy's action is the Euler output clipped to the action bounds (FlowMatchingModel.forward)
+        result["action_mse"] = (x.detach().clamp(model.low, model.high) - action).pow(2).mean().item()
     with loss.actor_network_params.to_module(loss.actor_network):
         z = z.requires_grad_(True)
         mu = loss.actor_network.module(observation, z, clamp=False)  # torchrl's OneStepModel

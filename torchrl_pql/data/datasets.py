@@ -639,14 +639,15 @@ def make_d4rl_env(env: str):
 
 def unflagged_ends(next_obs: np.ndarray, following: np.ndarray, ends: np.ndarray) -> np.ndarray:
     """Rows that end an episode without a terminal or timeout flag: their next observation
-    is not the following row's observation (``following[i]``), though ``ends[i]`` is False."""
-    return ~ends & (next_obs != following).any(axis=-1)
+    is not the following row's observation (``following[i]``), though ``ends[i]`` is False.
+    "Not" means more than 1e-6 apart in Euclidean norm, FQL's test in its ``get_dataset``."""
+    return ~ends & (np.linalg.norm(next_obs.astype(np.float64) - following, axis=-1) > 1e-6)
 
 
 def check_d4rl_file(raw: TensorDict, where: str, observation_shape: tuple, action_shape: tuple) -> None:
     """Checks a D4RL file's contents (TorchRL's TensorDict of it) before TorchRL reads them:
-    its keys, their lengths, shapes and values, and that ``next_observations`` is the
-    file's ``next_observations`` has the observations' shape."""
+    its keys, their lengths, shapes and values (``next_observations`` too, when the file
+    has it: it must have the observations' shape)."""
     missing = [key for key in D4RL_KEYS if key not in raw.keys()]
     if missing:
         raise DatasetError(f"{where}: missing key(s) {missing}; it has {sorted(raw.keys())}")
@@ -742,7 +743,10 @@ def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> Offlin
     keep = ~truncated
     if not keep.any():
         raise DatasetError(f"{where}: {target}: every row is a timeout, no transition is left")
-    action, clipped = _to_unit_actions(stored["action"].numpy()[keep].astype(np.float64), low, high, file)
+    try:
+        action, clipped = _to_unit_actions(stored["action"].numpy()[keep].astype(np.float64), low, high, file)
+    except DatasetError as err:  # torchrl has stored the file by now: say where
+        raise DatasetError(f"{err}; torchrl's copy of the file is {target}") from err
     reward = stored["next", "reward"].numpy()[keep]
     data = _transitions(obs[keep], action, next_obs[keep], reward, terminated[keep], terminated[keep], episode[keep])
     return OfflineDataset(
