@@ -57,6 +57,8 @@ def test_fql_trainer_runs_pql_unchanged():
         target_net_updater=SoftUpdate(loss, tau=0.005),
         offline_steps=5,
         batch_size=32,
+        clip_grad_norm=False,  # the README's quick start
+        auto_log_optim_steps=False,
     )
     trainer.train()
     assert trainer.completed_steps == 5

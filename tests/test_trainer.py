@@ -14,7 +14,7 @@ from helpers import synthetic_dataset
 from torchrl.checkpoint import Checkpoint
 
 from torchrl_pql.config import PQLConfig, apply, leaves
-from torchrl_pql.trainer import CHECKPOINTS, NonFiniteError, restore_latest, train, BestCheckpointRotation
+from torchrl_pql.trainer import CHECKPOINTS, NonFiniteError, restore_latest, train, make_trainer, BestCheckpointRotation
 
 
 # the short names users type as flags (steps, lr, compile, ...) -> dotted config paths
@@ -136,6 +136,10 @@ def test_invalid_config_fails_before_training(tmp_path):
         train(config(tmp_path, batch_size=0), synthetic_dataset())
     with pytest.raises(ValueError, match="device 'gpu0'"):
         train(config(tmp_path, device="gpu0"), synthetic_dataset())
+    with pytest.raises(ValueError, match="trainer.run_dir is not set"):
+        train(config(tmp_path, **{"trainer.run_dir": None}), synthetic_dataset())
+    with pytest.raises(ValueError, match="trainer.run_dir is not set"):
+        make_trainer(config(tmp_path, **{"trainer.run_dir": None}), synthetic_dataset())
 
 
 def wait_for(path, timeout=120):

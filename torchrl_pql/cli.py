@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     train = commands.add_parser("train", help="train a variant on an offline dataset")
-    train.add_argument("dataset", nargs="?", help="ogbench:<name>, minari:<id> or an OGBench .npz path (default: the embedded default); "
+    train.add_argument("dataset", nargs="?", help="ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path (default: the embedded default); "
                        "then any key=value overrides of the config")
     train.add_argument("--resume", action="store_true", help="continue the newest matching run (or --run-dir)")
     train.add_argument("--no-preset", action="store_true", help="ignore the per-task presets")

@@ -111,7 +111,7 @@ class OptimConfig:
 class DataConfig:
     """The dataset and how it is sampled."""
 
-    dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id> or an OGBench .npz path")
+    dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path")
     task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
     batch_size: int = arg(256, "transitions per gradient step")
     data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")

@@ -94,6 +94,13 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
 # ----------------------------------------------------------------------------- the trainer
 
 
+def _run_dir(cfg: PQLConfig) -> pathlib.Path:
+    if not cfg.trainer.run_dir:
+        raise ValueError("config: trainer.run_dir is not set: name the run's directory "
+                         "(torchrl-pql train picks one under <data dir>/runs)")
+    return pathlib.Path(cfg.trainer.run_dir)
+
+
 def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> OfflineToOnlineTrainer:
     """A torchrl ``OfflineToOnlineTrainer`` around PQLLoss, with PQL's hooks, for
     ``cfg.trainer.steps`` offline steps, then ``cfg.trainer.online_steps`` online ones.
@@ -104,7 +111,7 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> Offli
     ``anneal_frames`` on, so it would always anneal balanced sampling to all-online
     (FQL keeps it at one half).
     """
-    run_dir = pathlib.Path(cfg.trainer.run_dir)
+    run_dir = _run_dir(cfg)
     loss = build_loss(cfg, dataset)
     if cfg.trainer.compile:
         loss.compile(mode=cfg.trainer.compile_mode)  # in place: checkpoint keys are unchanged
@@ -208,7 +215,7 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     :class:`NonFiniteError` (no checkpoint after the fault) on a NaN or inf.
     """
     validate(cfg)
-    run_dir = pathlib.Path(cfg.trainer.run_dir)
+    run_dir = _run_dir(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.trainer.threads:
         torch.set_num_threads(cfg.trainer.threads)
