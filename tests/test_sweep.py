@@ -167,3 +167,25 @@ def test_collecting_a_results_folder_finds_every_run(tmp_path):
     (sweep.results_dir / "ogbench-t2" / "pql-seed0.json").rename(sweep.results_dir / "ogbench-t2" / "fql-seed0.json")
     with pytest.raises(ValueError, match="holds the result of ogbench-t2/pql-seed0"):
         study.collect_dir(sweep.results_dir)
+
+
+def test_local_jobs_get_sigint_back_when_this_process_ignores_it():
+    """Under nohup or '&', SIGINT is ignored here and would be in submitit's local controller too,
+    so job.cancel() could not stop a run; submit's local jobs are spawned with SIGINT restored."""
+    import signal
+    import subprocess
+    import sys
+
+    from torchrl_pql.sweep import _sigint_inheritable
+
+    probe = [sys.executable, "-c", "import signal; print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)"]
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert subprocess.run(probe, capture_output=True, text=True).stdout.strip() == "True"
+        with _sigint_inheritable(True):
+            assert subprocess.run(probe, capture_output=True, text=True).stdout.strip() == "False"
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # restored
+        with _sigint_inheritable(False):  # debug and slurm: untouched
+            assert subprocess.run(probe, capture_output=True, text=True).stdout.strip() == "True"
+    finally:
+        signal.signal(signal.SIGINT, previous)

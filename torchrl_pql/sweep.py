@@ -17,13 +17,16 @@ a final evaluation with more episodes) that :mod:`torchrl_pql.study` aggregates.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
 import os
 import pathlib
 import re
+import signal
 import statistics
+import threading
 import time
 
 import submitit
@@ -193,7 +196,26 @@ def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: i
         shares = [todo[i::parallel] for i in range(min(parallel, len(todo)))]
     else:  # debug
         shares = [todo]
-    return executor.map_array(SweepJob(), shares, [sweep] * len(shares))
+    with _sigint_inheritable(cluster == "local"):
+        return executor.map_array(SweepJob(), shares, [sweep] * len(shares))
+
+
+@contextlib.contextmanager
+def _sigint_inheritable(enabled: bool):
+    """Started in the background (``nohup``, ``&``), this process ignores SIGINT, and so would
+    submitit's local controller it spawns: ``job.cancel()`` (a SIGINT) would then do nothing
+    and the run would train to the end. A Python-level handler here resets to the default in
+    the child at exec, so the controller and its task get SIGINT back. (Neither submitit nor
+    torchrl does this; hand-written.)"""
+    if not enabled or threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def threads_per_job(parallel: int) -> int:
