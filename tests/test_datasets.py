@@ -616,7 +616,7 @@ def test_bad_d4rl_files_are_named(d4rl_file, tmp_path, monkeypatch, key, change,
         load_dataset("d4rl:hopper-medium-replay-v2", data_dir=tmp_path)
     message = str(info.value)
     assert "\n" not in message and message.startswith("d4rl:hopper-medium-replay-v2: hopper_medium_replay-v2.hdf5: ")
-    if key == "actions" and change is not None and "outside" in match:  # read after torchrl stored the file
+    if "outside the action space" in match:  # checked after torchrl stored the file
         assert message.endswith(f"torchrl's copy of the file is {tmp_path / 'd4rl' / 'hopper-medium-replay-v2'}")
 
 

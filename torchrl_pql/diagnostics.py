@@ -14,7 +14,8 @@ that the regularizer makes the behaviour flow smoother:
 - ``flow_loss``: the flow-matching loss ``E ||u(s, a_t, t) - (a - x0)||^2 / d`` at each
   ``t`` of the grid (FQL's per-coordinate BC loss, unweighted), where the fit is lost;
   ``action_mse``: ``E ||clip(x_N) - a||^2 / d``, the flow's 10-step action (clipped to the
-  action bounds, as the policy acts) against the dataset's (small for a precise policy on near-deterministic demonstrations).
+  action bounds, as the policy acts) against the dataset's (small for a precise policy on
+  near-deterministic demonstrations).
 - ``flow_noise_sensitivity``: ``E ||d x_N / d x_0||_F^2``, how much the flow's
   action moves with its initial noise (``d`` for the identity, 0 for a
   deterministic policy); ``one_step_noise_sensitivity`` is the same for the
