@@ -74,6 +74,15 @@ def mechanism(run_dir: pathlib.Path, data_dir) -> dict:
         "flow_noise_sensitivity", "one_step_noise_sensitivity", "action_mse")}}
 
 
+def _trained_on(run_dir: pathlib.Path) -> str | None:
+    """The task folder of the dataset a run directory trained on (None if its config is unreadable)."""
+    try:
+        dataset = json.loads((run_dir / "config.json").read_text())["data"]["dataset"]
+    except (OSError, ValueError, KeyError):
+        return None
+    return Run(dataset, "pql", 0).group
+
+
 def extract(table: dict, runs_dir: pathlib.Path, out_dir: pathlib.Path, data_dir) -> None:
     """Writes the mechanism file of every finished run that has none yet and whose run directory is here."""
     for task, rows in table.items():
@@ -81,8 +90,10 @@ def extract(table: dict, runs_dir: pathlib.Path, out_dir: pathlib.Path, data_dir
             for seed in row["seeds"]:
                 name = Run(task, spec, seed).name
                 path = out_dir / task / f"{name}.json"
-                # where the runs of the study were kept, and where torchrl_pql.sweep keeps them
-                run_dir = next((d for d in (runs_dir / name, runs_dir / task / name, runs_dir / "runs" / task / name) if (d / "checkpoints").is_dir()), None)
+                # where torchrl_pql.sweep keeps the runs, and where the study's first runner kept them (one
+                # folder per dataset, cube-single's at the top); a run directory counts only if it trained this task
+                candidates = (runs_dir / "runs" / task / name, runs_dir / task.removeprefix("ogbench-") / name, runs_dir / task / name, runs_dir / name)
+                run_dir = next((d for d in candidates if (d / "checkpoints").is_dir() and _trained_on(d) == task), None)
                 if path.exists() or run_dir is None:
                     continue
                 print(f"extracting {task}/{name}", flush=True)
