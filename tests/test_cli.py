@@ -44,6 +44,25 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
     assert result["step"] == 8 and 0 <= result["success"] <= 100
 
 
+def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir):
+    """``success`` is declared with the (1,) shape the env writes: torchrl inferred (), and the
+    collector's preallocated rollout was resized on every evaluation (deprecated in torch)."""
+    import warnings
+
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_pql.data.datasets import load_dataset
+    from torchrl_pql.evaluate import make_torchrl_env
+
+    data = load_dataset(str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), data_dir=data_dir)
+    env, _ = make_torchrl_env(data, seed=0)
+    assert env.full_observation_spec["success"].shape == (1,)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", "An output with one or more elements was resized")
+        check_env_specs(env)
+        assert env.rollout(5)["next", "success"].shape == (5, 1)
+
+
 @pytest.mark.slow
 def test_online_fine_tuning_after_the_offline_steps(data_dir, tmp_path, capsys):
     npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Evaluator
+from torchrl.data import Unbounded
 from torchrl.envs import ActionScaling, CatTensors, Compose, DoubleToFloat, TransformedEnv
 from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.libs.gym import GymWrapper
@@ -79,7 +80,10 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
         gym_env = SuccessInfo(gym_env)
     env = GymWrapper(gym_env, device="cpu")
     if dataset.kind == "ogbench":
-        env.set_info_dict_reader(default_info_dict_reader(["success"]))
+        # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's
+        # preallocated rollout then resizes it on every evaluation (deprecated in torch)
+        success_spec = {"success": Unbounded(shape=(1,), dtype=torch.float32)}
+        env.set_info_dict_reader(default_info_dict_reader(["success"], spec=success_spec))
     transforms = [DoubleToFloat(), action_scaling(dataset.action_low, dataset.action_high)]
     if dataset.observation_keys is not None:
         keys = [key[0] if len(key) == 1 else key for key in dataset.observation_keys]
