@@ -152,6 +152,21 @@ def test_aggregation_uses_the_seeds_every_task_finished(tmp_path):
     assert result["across_tasks"]["pql"]["seeds"] == [0]
 
 
+def test_each_task_has_its_own_iqm_over_its_own_seeds(tmp_path):
+    """With one seed in common the across-task row has no interval, and says so; each task's IQM
+    uses every seed of that task."""
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "pql"): [10.0, 20.0, 30.0, 40.0], ("t2", "pql"): [0.0]})
+    result = study.aggregate(study.collect(sweep, runs), reps=200)
+    cell = result["per_task"]["ogbench-t1"]["pql"]
+    assert cell["iqm"] == pytest.approx(25.0) and cell["iqm_ci"][0] < 25.0 < cell["iqm_ci"][1]
+    assert "iqm" not in result["per_task"]["ogbench-t2"]["pql"]  # one seed: no IQM of its own
+    md = study.to_markdown(result)
+    assert "| **IQM [95% CI]** | 5.0 (1 seed, no interval) |" in md and "| PQL (1 seed) | 2 | 5 |" in md
+    assert f"| ogbench-t1 | 25.0 [{cell['iqm_ci'][0]:.1f}, {cell['iqm_ci'][1]:.1f}] |" in md and "| ogbench-t2 | – |" in md
+    assert study.write(result, tmp_path / "out" / "t")[-1].stat().st_size > 1000  # the table image: the first table only
+
+
 def test_an_evaluation_without_a_score_is_named():
     with pytest.raises(KeyError, match="step 7 has neither"):
         study.score({"step": 7, "return": 1.0})

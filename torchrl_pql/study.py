@@ -131,6 +131,15 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
             across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
                                      "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
+    # each task's own IQM over its own seeds (every seed it has, not only those every task has); its own
+    # generator, so that adding a task or seed here leaves the across-task draws as they were
+    for task in tasks:
+        for spec, row in table[task].items():
+            if len(row["final"]) > 1:
+                matrix = {spec: np.array(row["final"])[:, None] / 100.0}
+                p, ci = rly.get_interval_estimates(matrix, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+                                                   random_state=np.random.RandomState(seed))
+                per_task[task][spec].update(iqm=100 * p[spec][0], iqm_ci=(100 * ci[spec][:, 0]).tolist())
     return {"tasks": tasks, "methods": specs, "per_task": per_task, "across_tasks": across,
             "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}
 
@@ -151,22 +160,32 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
             cells.append("–" if row is None else f"{row['mean']:.1f} ± {row['std']:.1f} ({', '.join(f'{v:.0f}' for v in row['values'])})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     across = result["across_tasks"]
+
+    def interval(a: dict, key: str) -> str:  # one seed per task: the bootstrap has nothing to resample
+        lo, hi = a[f"{key}_ci"]
+        return f"{a[key]:.1f} [{lo:.1f}, {hi:.1f}]" if len(a.get("seeds", [])) != 1 else f"{a[key]:.1f} (1 seed, no interval)"
+
     if across:
-        lines.append("| **IQM [95% CI]** | " + " | ".join(
-            f"{across[m]['iqm']:.1f} [{across[m]['iqm_ci'][0]:.1f}, {across[m]['iqm_ci'][1]:.1f}]" if m in across else "–"
-            for m in methods) + " |")
-        lines.append("| mean [95% CI] | " + " | ".join(
-            f"{across[m]['mean']:.1f} [{across[m]['mean_ci'][0]:.1f}, {across[m]['mean_ci'][1]:.1f}]" if m in across else "–"
-            for m in methods) + " |")
+        lines.append("| **IQM [95% CI]** | " + " | ".join(interval(across[m], "iqm") if m in across else "–" for m in methods) + " |")
+        lines.append("| mean [95% CI] | " + " | ".join(interval(across[m], "mean") if m in across else "–" for m in methods) + " |")
         lines.append("| seeds | " + " | ".join(str(len(across[m]["seeds"])) if m in across else "–" for m in methods) + " |")
     lines += ["", f"Cells: final success (%), mean ± std over seeds (each seed's value). {result['note']}."]
+    if len(result["tasks"]) > 1 and any("iqm" in row for rows in result["per_task"].values() for row in rows.values()):
+        lines += ["", "IQM per task over its own seeds [95% CI]:", "",
+                  "| task | " + " | ".join(method_name(m) for m in methods) + " |", "|---|" + "---:|" * len(methods)]
+        for task in result["tasks"]:
+            cells = [result["per_task"][task].get(m, {}) for m in methods]
+            lines.append(f"| {task} | " + " | ".join(
+                f"{c['iqm']:.1f} [{c['iqm_ci'][0]:.1f}, {c['iqm_ci'][1]:.1f}]" if "iqm" in c else "–" for c in cells) + " |")
     curves = {m: a["curve"] for m, a in across.items() if "curve" in a}
     if curves:
         steps = next(iter(curves.values()))["step"]
         lines += ["", "IQM success (%) across tasks at each evaluation [95% CI]:", "",
                   "| method | " + " | ".join(f"{s:,}" for s in steps) + " |", "|---|" + "---:|" * len(steps)]
         for m, c in curves.items():
-            lines.append(f"| {method_name(m)} | " + " | ".join(f"{v:.0f} [{lo:.0f}, {hi:.0f}]" for v, (lo, hi) in zip(c["iqm"], c["ci"])) + " |")
+            one = len(across[m]["seeds"]) == 1
+            lines.append(f"| {method_name(m)}{' (1 seed)' if one else ''} | " + " | ".join(
+                f"{v:.0f}" if one else f"{v:.0f} [{lo:.0f}, {hi:.0f}]" for v, (lo, hi) in zip(c["iqm"], c["ci"])) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -213,7 +232,10 @@ def plot_table(result: dict, path: pathlib.Path) -> pathlib.Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [line.strip("|").split("|") for line in to_markdown(result).splitlines() if line.startswith("| ") and "IQM success" not in line]
+    lines = to_markdown(result).splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("| "))
+    end = next((i for i in range(first, len(lines)) if not lines[i].startswith("|")), len(lines))
+    rows = [line.strip("|").split("|") for line in lines[first:end] if line.startswith("| ")]  # the first table
     n_methods = len(result["methods"])
     rows = [[c.strip().replace("**", "") for c in r] for r in rows if len(r) == n_methods + 1]
     header, body = rows[0], rows[1:]
