@@ -92,9 +92,11 @@ def extract(table: dict, runs_dir: pathlib.Path, out_dir: pathlib.Path, data_dir
                 path = out_dir / task / f"{name}.json"
                 # where torchrl_pql.sweep keeps the runs, and where the study's first runner kept them (one
                 # folder per dataset, cube-single's at the top); a run directory counts only if it trained this task
+                if path.exists():
+                    continue
                 candidates = (runs_dir / "runs" / task / name, runs_dir / task.removeprefix("ogbench-") / name, runs_dir / task / name, runs_dir / name)
                 run_dir = next((d for d in candidates if (d / "checkpoints").is_dir() and _trained_on(d) == task), None)
-                if path.exists() or run_dir is None:
+                if run_dir is None:
                     continue
                 print(f"extracting {task}/{name}", flush=True)
                 path.parent.mkdir(parents=True, exist_ok=True)

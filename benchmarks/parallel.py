@@ -6,7 +6,8 @@ uses the threads, so this measures it: the study profile's training (``[256, 256
 cube-single's official-size data) for ``--steps`` steps, first as one run with every thread, then
 as N runs at once with ``threads / N`` each, alternating for ``--rounds`` rounds. The figure is the
 summed median steps/s of the runs that train at the same time (the logged rows after the first
-1,000 steps, so compiling is left out), and the ratio against the single run of the same round.
+1,000 steps, so compiling is left out; each process also gets
+OMP_NUM_THREADS set to its threads), and the ratio against the single run of the same round.
 
     torchrl-pql generate cube-single          # the official-size dataset, once
     python benchmarks/parallel.py             # about 9 min on 2 cores
@@ -30,12 +31,14 @@ DATASET = "ogbench:cube-single-play-singletask-task2-v0"
 
 
 def launch(run_dir: pathlib.Path, threads: int, steps: int, seed: int) -> subprocess.Popen:
+    """One training, its stderr in ``<run_dir>.log``; OMP_NUM_THREADS is set to its threads as well."""
     cmd = [sys.executable, "-m", "torchrl_pql.cli", "train", DATASET, "--hidden-sizes", "256", "256",
            "--steps", str(steps), "--eval-interval", str(steps), "--eval-episodes", "1", "--compile",
            "--threads", str(threads), "--log-interval", "500", "--logger", "none", "--no-progress",
            "--seed", str(seed), "--run-dir", str(run_dir)]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(run_dir.with_suffix(".log"), "w"), env=env)
+    with open(run_dir.with_suffix(".log"), "w") as log:
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log, env=env)
 
 
 def median_speed(run_dir: pathlib.Path) -> float:
@@ -49,7 +52,10 @@ def phase(root: pathlib.Path, tag: str, runs: int, threads: int, steps: int) -> 
     procs = [launch(d, threads, steps, seed=i) for i, d in enumerate(dirs)]
     for d, p in zip(dirs, procs):
         if p.wait():
-            raise RuntimeError(f"training {d} exited {p.returncode}; see {d.with_suffix('.log')}")
+            for other in procs:
+                other.kill()
+            tail = "\n".join(d.with_suffix(".log").read_text().splitlines()[-15:])  # the folder goes with the error
+            raise RuntimeError(f"a training of the benchmark exited {p.returncode}; the end of its stderr:\n{tail}")
     return [median_speed(d) for d in dirs]
 
 
@@ -61,6 +67,11 @@ def main():
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
     args = parser.parse_args()
+    for name, value, least, why in (("--parallel", args.parallel, 1, ""), ("--threads", args.threads, args.parallel, " (one per run)"),
+                                     ("--steps", args.steps, 1500, " (speeds are read after step 1,000, every 500 steps)"),
+                                     ("--rounds", args.rounds, 1, "")):
+        if value < least:
+            parser.error(f"{name} {value} must be at least {least}{why}")
     if args.threads % args.parallel:
         parser.error(f"--threads {args.threads} does not split evenly into --parallel {args.parallel} runs")
     rounds = []

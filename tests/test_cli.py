@@ -51,16 +51,20 @@ def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir):
 
     from torchrl.envs.utils import check_env_specs
 
+    from torchrl_pql import make_pql_networks
     from torchrl_pql.data.datasets import load_dataset
-    from torchrl_pql.evaluate import make_torchrl_env
+    from torchrl_pql.evaluate import evaluate, make_torchrl_env
 
     data = load_dataset(str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), data_dir=data_dir)
     env, _ = make_torchrl_env(data, seed=0)
     assert env.full_observation_spec["success"].shape == (1,)
+    _, actor, _ = make_pql_networks(data.observation_dim, data.action_dim, hidden_sizes=[16])
     with warnings.catch_warnings():
         warnings.filterwarnings("error", "An output with one or more elements was resized")
         check_env_specs(env)
         assert env.rollout(5)["next", "success"].shape == (5, 1)
+        result = evaluate(actor, data, episodes=1)  # through torchrl's Evaluator and its collector
+    assert result["episode_length"] == 200 and result["success"] in (0.0, 100.0)
 
 
 @pytest.mark.slow
