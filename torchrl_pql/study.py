@@ -175,8 +175,7 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
                   "| task | " + " | ".join(method_name(m) for m in methods) + " |", "|---|" + "---:|" * len(methods)]
         for task in result["tasks"]:
             cells = [result["per_task"][task].get(m, {}) for m in methods]
-            lines.append(f"| {task} | " + " | ".join(
-                f"{c['iqm']:.1f} [{c['iqm_ci'][0]:.1f}, {c['iqm_ci'][1]:.1f}]" if "iqm" in c else "–" for c in cells) + " |")
+            lines.append(f"| {task} | " + " | ".join(interval(c, "iqm") if "iqm" in c else "–" for c in cells) + " |")
     curves = {m: a["curve"] for m, a in across.items() if "curve" in a}
     if curves:
         steps = next(iter(curves.values()))["step"]
