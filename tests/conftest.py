@@ -2,10 +2,18 @@
 import os
 
 import pytest
+import submitit  # noqa: F401  (see below)
 import torch
 
 from helpers import ACT, OBS, make_batch
 from torchrl_pql import make_pql_networks
+
+# submitit configures logging when it is first imported (logging.config.dictConfig), and that closes every
+# handler made before it. absl's handler (made when an OGBench environment first imports dm_control) closes the
+# stream it was made with unless that stream is the current sys.stderr: inside a test, that stream is pytest's
+# capture, which pytest then cannot read ("I/O operation on closed file", and the traceback is lost). A test that
+# first imports torchrl_pql.cli (which imports submitit) after an OGBench test hit that; importing submitit here,
+# before any test, puts its configuration first.
 
 
 @pytest.fixture
