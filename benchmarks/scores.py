@@ -11,7 +11,7 @@ checkpoint.
     torchrl-pql generate cube-single                  # the official-size dataset, once
     python benchmarks/scores.py --profile study --variants pql fql no_pde uniform_time --seeds 0 1 2 3
     python benchmarks/scores.py --profile paper --cluster slurm --partition gpu --gpus-per-job 1 --device cuda
-    python benchmarks/scores.py --profile study --collect   # only tabulate what has finished (of --variants)
+    python benchmarks/scores.py --profile study --collect   # only tabulate what has finished (of --variants, of --datasets if given)
 
 Writes ``benchmarks/results/scores-<profile>.{json,md,png}`` and ``-table.png``; runs live in
 the data directory (``<data-dir>/runs/scores-<profile>/``).
@@ -25,7 +25,7 @@ import sys
 
 from torchrl_pql import study
 from torchrl_pql.data.datasets import default_data_dir
-from torchrl_pql.sweep import CLUSTERS, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
+from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
 
 PROFILES = {
     # the paper's networks and steps (Table 7), for a GPU
@@ -56,7 +56,8 @@ def profile_overrides(profile: dict) -> list[str]:
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=sorted(PROFILES), default="study")
-    parser.add_argument("--datasets", nargs="+", default=["ogbench:cube-single-play-singletask-task2-v0"])
+    parser.add_argument("--datasets", nargs="+",
+                        help="default: cube-single task 2; with --collect, default: every dataset that has finished runs")
     parser.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
                         help="each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
@@ -82,21 +83,23 @@ def main():
     out = pathlib.Path(args.out)
     sweep = Sweep(data_dir / "runs" / f"scores-{args.profile}", out / "per-run" / args.profile, base=tuple(base),
                   final_episodes=FINAL_EPISODES[args.profile], data_dir=args.data_dir)
-    runs = make_runs(args.datasets, args.variants, args.seeds, parse_grid(args.grid))
+    datasets = args.datasets or ["ogbench:cube-single-play-singletask-task2-v0"]
+    runs = make_runs(datasets, args.variants, args.seeds, parse_grid(args.grid))
     if not args.collect:
         jobs = submit(runs, sweep, cluster=args.cluster, parallel=args.parallel, partition=args.partition,
                       gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, time_limit_min=args.time_limit)
         print(f"{len(runs)} runs, {len(jobs)} {args.cluster} job(s); logs in {sweep.sweep_dir / 'submitit'}", flush=True)
         for job in jobs:
             job.result()
-    if args.collect:  # every finished run of the profile (all its datasets) of the --variants given
+    if args.collect:  # every finished run of the profile (of the --datasets, if given) of the --variants given
+        groups = None if args.datasets is None else {Run(d, "", 0).group for d in args.datasets}
         table = {task: {spec: row for spec, row in rows.items() if spec in args.variants}
-                 for task, rows in study.collect_dir(sweep.results_dir).items()}
+                 for task, rows in study.collect_dir(sweep.results_dir).items() if groups is None or task in groups}
         table = {task: rows for task, rows in table.items() if rows}
     else:
         table = study.collect(sweep, runs)
     result = study.aggregate(table)
-    labels = {dataset_label(d): d for d in args.datasets}
+    labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]
     result["budget"] = {"profile": args.profile, **PROFILES[args.profile], "final_episodes": FINAL_EPISODES[args.profile]}
     result["machine"] = study.hardware(args.device)

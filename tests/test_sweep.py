@@ -164,6 +164,7 @@ def test_each_task_has_its_own_iqm_over_its_own_seeds(tmp_path):
     md = study.to_markdown(result)
     assert "| **IQM [95% CI]** | 5.0 (1 seed, no interval) |" in md and "| PQL (1 seed) | 2 | 5 |" in md
     assert f"| ogbench-t1 | 25.0 [{cell['iqm_ci'][0]:.1f}, {cell['iqm_ci'][1]:.1f}] |" in md and "| ogbench-t2 | – |" in md
+    assert "| ogbench-t2 | 0.0 (1 seed) |" in md and "± 0.0" not in md  # one seed has no spread to print
     assert study.write(result, tmp_path / "out" / "t")[-1].stat().st_size > 1000  # the table image: the first table only
 
 

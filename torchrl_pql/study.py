@@ -157,7 +157,12 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
         cells = []
         for m in methods:
             row = result["per_task"][task].get(m)
-            cells.append("–" if row is None else f"{row['mean']:.1f} ± {row['std']:.1f} ({', '.join(f'{v:.0f}' for v in row['values'])})")
+            if row is None:
+                cells.append("–")
+            elif len(row["values"]) == 1:  # one seed has no spread: no "± 0.0"
+                cells.append(f"{row['mean']:.1f} (1 seed)")
+            else:
+                cells.append(f"{row['mean']:.1f} ± {row['std']:.1f} ({', '.join(f'{v:.0f}' for v in row['values'])})")
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     across = result["across_tasks"]
 
