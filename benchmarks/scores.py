@@ -96,6 +96,11 @@ def main():
         table = {task: {spec: row for spec, row in rows.items() if spec in args.variants}
                  for task, rows in study.collect_dir(sweep.results_dir).items() if groups is None or task in groups}
         table = {task: rows for task, rows in table.items() if rows}
+        if groups is not None and groups - table.keys():  # a mistyped name must not rewrite the table without it
+            raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} for {', '.join(sorted(groups - table.keys()))} "
+                             f"under {sweep.results_dir} (it has: {', '.join(p.name for p in sorted(sweep.results_dir.glob('*/'))) or 'nothing'})")
+        if not table:
+            raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} under {sweep.results_dir}")
     else:
         table = study.collect(sweep, runs)
     result = study.aggregate(table)

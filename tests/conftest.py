@@ -10,10 +10,11 @@ from torchrl_pql import make_pql_networks
 
 # submitit configures logging when it is first imported (logging.config.dictConfig), and that closes every
 # handler made before it. absl's handler (made when an OGBench environment first imports dm_control) closes the
-# stream it was made with unless that stream is the current sys.stderr: inside a test, that stream is pytest's
-# capture, which pytest then cannot read ("I/O operation on closed file", and the traceback is lost). A test that
-# first imports torchrl_pql.cli (which imports submitit) after an OGBench test hit that; importing submitit here,
-# before any test, puts its configuration first.
+# stream it was made with unless that stream is the current sys.stderr: made inside a test, that stream is
+# pytest's capture file, and a test that uses capsys has replaced sys.stderr, so the file is closed and pytest
+# cannot read it ("I/O operation on closed file", and the traceback is lost). A capsys test in test_datasets.py
+# that first imported torchrl_pql.cli (which imports submitit) after an OGBench test hit that when only that file
+# was collected (the other files import torchrl_pql.cli at collection); importing submitit here puts it first.
 
 
 @pytest.fixture

@@ -174,7 +174,7 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
         lines.append("| **IQM [95% CI]** | " + " | ".join(interval(across[m], "iqm") if m in across else "–" for m in methods) + " |")
         lines.append("| mean [95% CI] | " + " | ".join(interval(across[m], "mean") if m in across else "–" for m in methods) + " |")
         lines.append("| seeds | " + " | ".join(str(len(across[m]["seeds"])) if m in across else "–" for m in methods) + " |")
-    lines += ["", f"Cells: final success (%), mean ± std over seeds (each seed's value). {result['note']}."]
+    lines += ["", f"Cells: final success (%), mean ± std over seeds (each seed's value; one seed: its value). {result['note']}."]
     if len(result["tasks"]) > 1 and any("iqm" in row for rows in result["per_task"].values() for row in rows.values()):
         lines += ["", "IQM per task over its own seeds [95% CI]:", "",
                   "| task | " + " | ".join(method_name(m) for m in methods) + " |", "|---|" + "---:|" * len(methods)]
@@ -202,20 +202,24 @@ def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
 
     across = result["across_tasks"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    labels = {m: method_name(m) + (" (1 seed)" if len(across[m]["seeds"]) == 1 else "") for m in across}
     for k, m in enumerate(across):
         a, color = across[m], f"C{k}"
+        bands = len(a["seeds"]) > 1  # one seed per task: the bootstrap has nothing to resample, no band to draw
         for j, key in enumerate(("iqm", "mean")):
             lo, hi = a[f"{key}_ci"]
-            axes[0].errorbar(a[key], k + 0.2 * j, xerr=[[a[key] - lo], [hi - a[key]]], fmt="o" if j == 0 else "s",
-                             color=color, capsize=3, label=None)
+            axes[0].errorbar(a[key], k + 0.2 * j, xerr=[[a[key] - lo], [hi - a[key]]] if bands else None,
+                             fmt="o" if j == 0 else "s", color=color, capsize=3, label=None)
         prof = a["profile"]
-        axes[1].plot(prof["tau"], prof["fraction"], color=color, label=method_name(m))
-        axes[1].fill_between(prof["tau"], prof["ci"][0], prof["ci"][1], color=color, alpha=0.15)
+        axes[1].plot(prof["tau"], prof["fraction"], color=color, label=labels[m])
+        if bands:
+            axes[1].fill_between(prof["tau"], prof["ci"][0], prof["ci"][1], color=color, alpha=0.15)
         if "curve" in a:
             c = a["curve"]
-            axes[2].plot(c["step"], c["iqm"], marker="o", color=color, label=method_name(m))
-            axes[2].fill_between(c["step"], [lo for lo, _ in c["ci"]], [hi for _, hi in c["ci"]], color=color, alpha=0.15)
-    axes[0].set_yticks(range(len(across)), [method_name(m) for m in across], fontsize=8)
+            axes[2].plot(c["step"], c["iqm"], marker="o", color=color, label=labels[m])
+            if bands:
+                axes[2].fill_between(c["step"], [lo for lo, _ in c["ci"]], [hi for _, hi in c["ci"]], color=color, alpha=0.15)
+    axes[0].set_yticks(range(len(across)), [labels[m] for m in across], fontsize=8)
     axes[0].set_xlabel("success (%): IQM (o) and mean (s), 95% CI")
     axes[1].set_xlabel("success threshold τ (%)")
     axes[1].set_ylabel("fraction of runs > τ")
