@@ -27,6 +27,7 @@ from torchrl_pql import study
 from torchrl_pql.data.datasets import default_data_dir
 from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
 
+DEFAULT_DATASET = "ogbench:cube-single-play-singletask-task2-v0"
 PROFILES = {
     # the paper's networks and steps (Table 7), for a GPU
     "paper": {"networks.hidden_sizes": [512, 512, 512, 512], "trainer.steps": 1_000_000, "eval.interval": 100_000,
@@ -57,7 +58,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=sorted(PROFILES), default="study")
     parser.add_argument("--datasets", nargs="+",
-                        help="default: cube-single task 2; with --collect, default: every dataset that has finished runs")
+                        help=f"default: {DEFAULT_DATASET}; with --collect, default: every dataset that has finished runs")
     parser.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
                         help="each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
@@ -83,7 +84,7 @@ def main():
     out = pathlib.Path(args.out)
     sweep = Sweep(data_dir / "runs" / f"scores-{args.profile}", out / "per-run" / args.profile, base=tuple(base),
                   final_episodes=FINAL_EPISODES[args.profile], data_dir=args.data_dir)
-    datasets = args.datasets or ["ogbench:cube-single-play-singletask-task2-v0"]
+    datasets = args.datasets or [DEFAULT_DATASET]
     runs = make_runs(datasets, args.variants, args.seeds, parse_grid(args.grid))
     if not args.collect:
         jobs = submit(runs, sweep, cluster=args.cluster, parallel=args.parallel, partition=args.partition,
@@ -96,8 +97,9 @@ def main():
         table = {task: {spec: row for spec, row in rows.items() if spec in args.variants}
                  for task, rows in study.collect_dir(sweep.results_dir).items() if groups is None or task in groups}
         table = {task: rows for task, rows in table.items() if rows}
-        if groups is not None and groups - table.keys():  # a mistyped name must not rewrite the table without it
-            raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} for {', '.join(sorted(groups - table.keys()))} "
+        missing = set() if groups is None else groups - table.keys()
+        if missing:  # a mistyped name must not rewrite the table without it
+            raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} for {', '.join(sorted(missing))} "
                              f"under {sweep.results_dir} (it has: {', '.join(p.name for p in sorted(sweep.results_dir.glob('*/'))) or 'nothing'})")
         if not table:
             raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} under {sweep.results_dir}")
