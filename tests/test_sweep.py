@@ -168,6 +168,21 @@ def test_each_task_has_its_own_iqm_over_its_own_seeds(tmp_path):
     assert study.write(result, tmp_path / "out" / "t")[-1].stat().st_size > 1000  # the table image: the first table only
 
 
+def test_aggregation_is_reproducible_whatever_numpy_s_global_state(tmp_path):
+    """rliable 1.2 resamples with numpy's global generator, not the random_state it is handed:
+    the same table gives the same intervals, and the caller's global state is left as it was."""
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "pql"): [10.0, 20.0, 30.0, 40.0], ("t2", "pql"): [50.0, 60.0, 70.0, 100.0]})
+    table = study.collect(sweep, runs)
+    np.random.seed(1)
+    first = study.aggregate(table, reps=200)
+    after = np.random.random()
+    np.random.seed(2)
+    assert study.aggregate(table, reps=200) == first
+    np.random.seed(1)
+    assert np.random.random() == after  # the caller's global state is put back
+
+
 def test_an_evaluation_without_a_score_is_named():
     with pytest.raises(KeyError, match="step 7 has neither"):
         study.score({"step": 7, "return": 1.0})

@@ -12,6 +12,7 @@ files and lay out the paper's table.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
 import statistics
@@ -83,6 +84,19 @@ def _matrix(table: dict, spec: str, tasks: list[str], key=lambda row, i: row["fi
     return np.array([[key(r, r["seeds"].index(s)) / 100.0 for r in rows] for s in seeds]), seeds
 
 
+@contextlib.contextmanager
+def _numpy_seeded(seed: int):
+    """numpy's global generator seeded, and put back after. rliable 1.2's StratifiedBootstrap draws its
+    resamples with ``np.random.choice`` (``update_indices``), not from the ``random_state`` it is handed,
+    so without this the intervals change from one call to the next."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
     """The per-task table plus rliable's across-task IQM, mean, performance profile and IQM curves."""
     import warnings
@@ -110,35 +124,37 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             finals[spec], seeds_used[spec] = matrix, seeds
     rng = np.random.RandomState(seed)
     across: dict = {}
-    if finals:
-        iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
-        points, intervals = rly.get_interval_estimates(finals, iqm_mean, reps=reps, random_state=rng)
-        taus = np.linspace(0.0, 1.0, 21)
-        profiles, profile_cis = rly.create_performance_profile(finals, taus, reps=reps)
-        for spec in finals:
-            across[spec] = {
-                "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
-                "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
-                "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(),
-                            "ci": profile_cis[spec].tolist()},
-            }
-        for spec in finals:
-            curves = [table[t][spec]["curves"] for t in tasks]
-            steps = [s for s, _ in curves[0][0]]
-            if any(len(c) != len(steps) for task_curves in curves for c in task_curves):
-                continue  # runs evaluated at different steps: no common curve
-            per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
-            p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
-            across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
-                                     "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
+    if finals:  # rliable draws from numpy's global generator: see _numpy_seeded
+        with _numpy_seeded(seed):
+            iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
+            points, intervals = rly.get_interval_estimates(finals, iqm_mean, reps=reps, random_state=rng)
+            taus = np.linspace(0.0, 1.0, 21)
+            profiles, profile_cis = rly.create_performance_profile(finals, taus, reps=reps)
+            for spec in finals:
+                across[spec] = {
+                    "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
+                    "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
+                    "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(),
+                                "ci": profile_cis[spec].tolist()},
+                }
+            for spec in finals:
+                curves = [table[t][spec]["curves"] for t in tasks]
+                steps = [s for s, _ in curves[0][0]]
+                if any(len(c) != len(steps) for task_curves in curves for c in task_curves):
+                    continue  # runs evaluated at different steps: no common curve
+                per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
+                p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
+                across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
+                                         "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
     # each task's own IQM over its own seeds (every seed it has, not only those every task has); its own
-    # generator, so that adding a task or seed here leaves the across-task draws as they were
+    # seeding, so that adding a task or seed here leaves the across-task draws as they were
     for task in tasks:
         for spec, row in table[task].items():
             if len(row["final"]) > 1:
                 matrix = {spec: np.array(row["final"])[:, None] / 100.0}
-                p, ci = rly.get_interval_estimates(matrix, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-                                                   random_state=np.random.RandomState(seed))
+                with _numpy_seeded(seed):
+                    p, ci = rly.get_interval_estimates(matrix, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+                                                       random_state=np.random.RandomState(seed))
                 per_task[task][spec].update(iqm=100 * p[spec][0], iqm_ci=(100 * ci[spec][:, 0]).tolist())
     return {"tasks": tasks, "methods": specs, "per_task": per_task, "across_tasks": across,
             "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}
