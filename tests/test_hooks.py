@@ -116,3 +116,26 @@ def test_a_resume_evaluates_on_the_interval_it_is_given(tmp_path):
 
     assert run(6, 4, resume=False) == [4, 6]
     assert run(12, 3, resume=True) == [9, 12]  # torchrl's restored schedule (next due 8) gave [8, 12]
+
+
+def test_a_resume_at_the_last_step_does_not_evaluate_that_step_again(tmp_path):
+    # A run stopped by a signal just after its last step's evaluation and checkpoint resumes at that
+    # step with nothing to train: torchrl's hook forgets the step it triggered on a restore, and the
+    # end-of-run evaluation ran again, adding a second row for the step.
+    from torchrl_pql.trainer import restore_latest
+
+    data = synthetic_dataset()
+
+    def run(resume):
+        trainer = make_trainer(config(tmp_path, steps=6), data)
+        evaluator = CountingEvaluator()
+        StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=True, dataset=data,
+                          history=trainer.train_log.history, log=lambda m: None).register(trainer)
+        if resume:
+            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+            assert trainer.completed_steps == 6
+        trainer.train()
+        return evaluator.steps, [r["step"] for r in trainer.train_log.history["eval"]]
+
+    assert run(resume=False) == ([3, 6], [3, 6])
+    assert run(resume=True) == ([], [3, 6])

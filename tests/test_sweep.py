@@ -183,6 +183,18 @@ def test_aggregation_is_reproducible_whatever_numpy_s_global_state(tmp_path):
     assert np.random.random() == after  # the caller's global state is put back
 
 
+def test_a_step_evaluated_twice_is_one_curve_point_with_both_evaluations(tmp_path):
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "fql"): [40.0, 60.0]})
+    path = sweep.result_file(runs[1])
+    result = json.loads(path.read_text())
+    result["eval"].append({"step": 20, "success": 70.0})  # the same weights evaluated again after a resume
+    path.write_text(json.dumps(result))
+    table = study.collect(sweep, runs)
+    assert table["ogbench-t1"]["fql"]["curves"] == [[[10, 20.0], [20, 40.0]], [[10, 30.0], [20, 65.0]]]
+    assert study.aggregate(table, reps=100)["across_tasks"]["fql"]["curve"]["step"] == [10, 20]
+
+
 def test_an_evaluation_without_a_score_is_named():
     with pytest.raises(KeyError, match="step 7 has neither"):
         study.score({"step": 7, "return": 1.0})

@@ -180,7 +180,9 @@ class StepEvaluatorHook(EvaluatorHook):
                 while self._awaiting and (result := self.evaluator.wait(timeout=self.wait_at_end_timeout)) is not None:
                     self._log_result(result)
                 step = self._trainer.completed_steps
-                if self._last_triggered_frame != step:  # the last step's evaluation was skipped while one ran
+                # The last step's evaluation was skipped while one ran. A resume at the last step keeps
+                # the step last evaluated (torchrl restores it) but not the one triggered.
+                if step not in (self._last_triggered_frame, self._last_completed_frame):
                     self._last_triggered_frame = step
                     self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
         finally:

@@ -42,6 +42,16 @@ def final_score(result: dict) -> float:
     return score(result["final"] if result.get("final") else result["eval"][-1])
 
 
+def curve(evaluations: list[dict]) -> list[list]:
+    """``[[step, score], ...]``, one point per step. A step evaluated twice (a run resumed before the fix
+    to ``StepEvaluatorHook``'s resume at its last step evaluated the same weights again) gets the mean
+    of its evaluations, so that every one is used and the run's curve has the same steps as the others."""
+    by_step: dict = {}
+    for row in evaluations:
+        by_step.setdefault(row["step"], []).append(score(row))
+    return [[step, statistics.mean(values)] for step, values in by_step.items()]
+
+
 def collect(sweep: Sweep, runs: list[Run]) -> dict:
     """``{task: {spec: {"seeds", "final", "curves", "steps_per_s"}}}`` of the runs that have a result."""
     table: dict = {}
@@ -52,7 +62,7 @@ def collect(sweep: Sweep, runs: list[Run]) -> dict:
         row = table.setdefault(run.group, {}).setdefault(run.spec, {"seeds": [], "final": [], "curves": [], "steps_per_s": []})
         row["seeds"].append(run.seed)
         row["final"].append(final_score(result))
-        row["curves"].append([[r["step"], score(r)] for r in result["eval"]])
+        row["curves"].append(curve(result["eval"]))
         row["steps_per_s"].append(result["steps_per_s_median"])
     return table
 
