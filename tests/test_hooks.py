@@ -139,3 +139,47 @@ def test_a_resume_at_the_last_step_does_not_evaluate_that_step_again(tmp_path):
 
     assert run(resume=False) == ([3, 6], [3, 6])
     assert run(resume=True) == ([], [3, 6])
+
+
+class LateEvaluator(CountingEvaluator):
+    """An asynchronous evaluator whose result for ``last_step`` arrives only when waited for, after
+    that step's checkpoint; earlier results arrive at the next poll."""
+
+    def __init__(self, last_step):
+        super().__init__()
+        self.last_step, self.result = last_step, None
+
+    def trigger_eval(self, weights=None, step=None):
+        self.steps.append(step)
+        self.pending, self.result = True, {"eval/reward": 0.0, "eval/episode_length": 1.0, "eval/step": step}
+        return True
+
+    def poll(self):
+        if not self.pending or self.result["eval/step"] == self.last_step:
+            return None
+        return self.wait()
+
+    def wait(self, timeout=None):
+        self.pending = False
+        return self.result
+
+
+def test_a_resume_at_the_last_step_evaluates_it_when_its_checkpoint_has_no_result(tmp_path):
+    from torchrl_pql.trainer import restore_latest
+
+    data = synthetic_dataset()
+
+    def run(resume):
+        trainer = make_trainer(config(tmp_path, steps=6), data)
+        evaluator = LateEvaluator(last_step=6)
+        StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data,
+                          history=trainer.train_log.history, log=lambda m: None).register(trainer)
+        if resume:
+            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+            assert [r["step"] for r in trainer.train_log.history["eval"]] == [3]  # checkpointed before 6's result
+        trainer.train()
+        return evaluator.steps, [r["step"] for r in trainer.train_log.history["eval"]]
+
+    assert run(resume=False) == ([3, 6], [3, 6])
+    evaluated, rows = run(resume=True)
+    assert rows == [3, 6] and evaluated == [6]

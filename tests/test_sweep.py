@@ -193,6 +193,7 @@ def test_a_step_evaluated_twice_is_one_curve_point_with_both_evaluations(tmp_pat
     table = study.collect(sweep, runs)
     assert table["ogbench-t1"]["fql"]["curves"] == [[[10, 20.0], [20, 40.0]], [[10, 30.0], [20, 65.0]]]
     assert study.aggregate(table, reps=100)["across_tasks"]["fql"]["curve"]["step"] == [10, 20]
+    assert study.final_score({"eval": result["eval"]}) == 65.0  # no final evaluation: the last curve point
 
 
 def test_an_evaluation_without_a_score_is_named():

@@ -38,8 +38,8 @@ def score(row: dict) -> float:
 
 
 def final_score(result: dict) -> float:
-    """The final evaluation's score (the last training evaluation where there was no final one)."""
-    return score(result["final"] if result.get("final") else result["eval"][-1])
+    """The final evaluation's score (where there was no final one, the last training step's, as its curve point)."""
+    return score(result["final"]) if result.get("final") else curve(result["eval"])[-1][1]
 
 
 def curve(evaluations: list[dict]) -> list[list]:
@@ -150,7 +150,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             for spec in finals:
                 curves = [table[t][spec]["curves"] for t in tasks]
                 steps = [s for s, _ in curves[0][0]]
-                if any(len(c) != len(steps) for task_curves in curves for c in task_curves):
+                if any([s for s, _ in c] != steps for task_curves in curves for c in task_curves):
                     continue  # runs evaluated at different steps: no common curve
                 per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
                 p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
