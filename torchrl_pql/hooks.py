@@ -180,9 +180,7 @@ class StepEvaluatorHook(EvaluatorHook):
                 while self._awaiting and (result := self.evaluator.wait(timeout=self.wait_at_end_timeout)) is not None:
                     self._log_result(result)
                 step = self._trainer.completed_steps
-                # The last step's evaluation was skipped while one ran. A resume at the last step keeps
-                # the step last evaluated (torchrl restores it) but not the one triggered.
-                if step not in (self._last_triggered_frame, self._last_completed_frame):
+                if self._last_triggered_frame != step:  # the last step's evaluation was skipped while one ran
                     self._last_triggered_frame = step
                     self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
         finally:
@@ -194,6 +192,12 @@ class StepEvaluatorHook(EvaluatorHook):
         ``pending`` up to 0.1 s before its result can be polled; in that window torchrl's hook
         would start another evaluation, and its drain at the end can miss the last result."""
         return self._last_triggered_frame is not None and self._last_triggered_frame != self._last_completed_frame
+
+    def load_state_dict(self, state_dict) -> None:
+        super().load_state_dict(state_dict)
+        # torchrl's restore forgets the step last triggered. Nothing is in flight after a restore, so it is
+        # the step last evaluated; left at None, a run resumed at its last step evaluated that step again.
+        self._last_triggered_frame = self._last_completed_frame
 
     def latest_score(self, step: int) -> float | None:
         """The score of the evaluation of step ``step``'s weights, if it has finished."""
