@@ -234,3 +234,82 @@ def test_pql_says_when_the_penalty_takes_the_slow_path(batch):
     loss.make_value_estimator(gamma=0.99)
     with pytest.warns(RuntimeWarning, match="not a hook-free Linear/GELU MLP.*torch.func.jvp"):
         loss(batch)
+
+
+# ----------------------------------------------------------------------------- the endpoint target and the time weight
+
+
+def endpoint_jacobian(fn, x, t):
+    """``d/dx [x + (1 - t) fn(x)]`` per row, from torch.autograd.functional.jacobian."""
+    return torch.eye(x.shape[-1]) + (1 - t).view(-1, 1, 1) * per_sample_jacobian(fn, x)
+
+
+def test_endpoint_exact_matches_autograd_jacobian():
+    _, fn, x = random_field()
+    t = torch.linspace(0.05, 0.95, x.shape[0])
+    expected = endpoint_jacobian(fn, x, t).square().sum((-1, -2))
+    got = JacobianRegularizer(estimator="exact", target="endpoint").penalty_per_sample(fn, x, t)
+    torch.testing.assert_close(got, expected)
+    # The (1 - t) factor matters: without it (or at t = 0 for every row) the value differs.
+    no_factor = (torch.eye(x.shape[-1]) + per_sample_jacobian(fn, x)).square().sum((-1, -2))
+    assert not torch.allclose(got, no_factor, rtol=1e-2)
+
+
+@pytest.mark.parametrize("probe", ["gaussian", "rademacher"])
+def test_endpoint_hutchinson_is_unbiased(probe):
+    _, fn, x = random_field()
+    t = torch.linspace(0.05, 0.95, x.shape[0])
+    exact = JacobianRegularizer(estimator="exact", target="endpoint").penalty_per_sample(fn, x, t).detach()
+    torch.manual_seed(4)
+    reg = JacobianRegularizer(num_probes=1, probe=probe, target="endpoint")
+    draws = 2000
+    samples = reg.penalty_per_sample(fn, x.repeat(draws, 1), t.repeat(draws)).detach().view(draws, -1)
+    z = (samples.mean(0) - exact) / (samples.std(0) / draws**0.5 + 1e-12)
+    assert (z.abs() < 5).all(), z
+
+
+@pytest.mark.parametrize("estimator", ["exact", "hutchinson"])
+def test_endpoint_penalty_is_zero_for_the_ideal_flow(estimator):
+    # u = (c - a_t) / (1 - t): the endpoint a_t + (1 - t) u = c does not move with a_t.
+    d, rows = 3, 6
+    c = torch.randn(rows, d)
+    t = torch.linspace(0.1, 0.9, rows)
+    fn = lambda a: (c - a) / (1 - t).unsqueeze(-1)  # noqa: E731
+    x = torch.randn(rows, d)
+    penalty = JacobianRegularizer(estimator=estimator, target="endpoint").penalty_per_sample(fn, x, t)
+    torch.testing.assert_close(penalty, torch.zeros(rows), atol=1e-10, rtol=0)
+    # The velocity penalty of the same flow is d / (1 - t)^2: largest near t = 1.
+    velocity = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    torch.testing.assert_close(velocity, d / (1 - t) ** 2)
+
+
+def test_time_power_weights_each_sample_by_one_minus_t():
+    _, fn, x = random_field()
+    t = torch.linspace(0.05, 0.95, x.shape[0])
+    plain = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    weighted = JacobianRegularizer(estimator="exact", time_power=2).penalty_per_sample(fn, x, t)
+    torch.testing.assert_close(weighted, (1 - t) ** 2 * plain)
+    both = JacobianRegularizer(estimator="exact", target="endpoint", time_power=1).penalty_per_sample(fn, x, t)
+    torch.testing.assert_close(both, (1 - t) * endpoint_jacobian(fn, x, t).square().sum((-1, -2)))
+
+
+def test_a_time_dependent_penalty_without_the_time_is_named():
+    _, fn, x = random_field()
+    for reg in (JacobianRegularizer(target="endpoint"), JacobianRegularizer(time_power=2)):
+        with pytest.raises(ValueError, match="needs the time of each of the 8 rows"):
+            reg.penalty_per_sample(fn, x)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"target": "bogus"}, "target"),
+        ({"target": "endpoint", "penalty": "divergence", "num_probes": 2}, "target='endpoint' needs penalty='frobenius'"),
+        ({"time_power": -1}, "time_power"),
+        ({"time_power": float("nan")}, "time_power"),
+        ({"time_power": True}, "time_power"),
+    ],
+)
+def test_invalid_target_and_time_power(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        JacobianRegularizer(**kwargs)

@@ -25,10 +25,11 @@ OWNERS = {
 }
 
 
+@pytest.mark.parametrize("penalty", [{}, {"target": "endpoint"}, {"time_power": 2.0}], ids=["velocity", "endpoint", "time_power"])
 @pytest.mark.parametrize("time", ["uniform", "shared"])
 @pytest.mark.parametrize("key", list(OWNERS))
-def test_each_loss_reaches_only_its_network(networks, batch, key, time):
-    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(time=time))
+def test_each_loss_reaches_only_its_network(networks, batch, key, time, penalty):
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(time=time, **penalty))
     out = loss(batch)
     out[key].backward()
     for name, param in loss.named_parameters():
@@ -451,11 +452,13 @@ def test_flow_loss_is_equation_11_rebuilt_by_hand(networks, batch):
     assert beta.log_prob(time).exp().mul(time / (1 - time)).squeeze(-1).allclose(weight, rtol=1e-4)
 
 
+@pytest.mark.parametrize("target", ["velocity", "endpoint"])
 @pytest.mark.parametrize("time_mode", ["shared", "uniform"])
-def test_penalty_is_taken_at_the_interpolant(networks, batch, time_mode):
+def test_penalty_is_taken_at_the_interpolant(networks, batch, time_mode, target):
     # With the exact estimator, jacobian_norm_sq is ||du/da_t||_F^2 at a_t = (1 - t) x0 + t a:
-    # the flow loss's own t ~ Beta and x0 (shared), or the penalty's own t ~ U(0, 1) and x0 (uniform).
-    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time=time_mode))
+    # the flow loss's own t ~ Beta and x0 (shared), or the penalty's own t ~ U(0, 1) and x0 (uniform);
+    # with target="endpoint", ||I + (1 - t) du/da_t||_F^2 at the same point and t.
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time=time_mode, target=target))
     torch.manual_seed(5)
     out = loss(batch.clone()) if time_mode == "shared" else loss.pde_loss(batch.clone())[1]
     torch.manual_seed(5)
@@ -469,6 +472,8 @@ def test_penalty_is_taken_at_the_interpolant(networks, batch, time_mode):
     norms = []
     for i in range(action.shape[0]):
         jac = torch.autograd.functional.jacobian(lambda a: _velocity(loss, observation[i], a, time[i]), a_t[i])
+        if target == "endpoint":
+            jac = torch.eye(jac.shape[0]) + (1 - time[i]) * jac
         norms.append(jac.square().sum())
     torch.testing.assert_close(out["jacobian_norm_sq"], torch.stack(norms).mean(), rtol=1e-4, atol=1e-6)
 

@@ -27,7 +27,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 from torchrl.trainers.algorithms.configs.objectives import FQLLossConfig
 
-from torchrl_pql.jacobian import ESTIMATORS, PROBES, TIMES
+from torchrl_pql.jacobian import ESTIMATORS, PROBES, TARGETS, TIMES
 from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import ACTIVATIONS, PAPER_HIDDEN_SIZES
 from torchrl_pql.time_sampler import WEIGHTINGS
@@ -72,6 +72,10 @@ class JacobianRegularizerConfig:
     batch_fraction: float = arg(1.0, "share of the batch the penalty is estimated on (1 = all)", flag="jacobian-batch-fraction")
     per_coordinate: bool = arg(True, "average the penalty over action coordinates like the flow loss", flag="jacobian-per-coordinate")
     warmup_steps: int = arg(0, "gradient steps over which lambda ramps up from 0 (0: constant, the paper's)", flag="jacobian-warmup")
+    target: str = arg("velocity", "what is penalised: the velocity's Jacobian (the paper's) or the endpoint prediction's, "
+                      "||I + (1 - t) du/da_t||^2, which is zero for the ideal flow", choices=TARGETS, flag="jacobian-target")
+    time_power: float = arg(0.0, "weight each sample's penalty by (1 - t)^p, p this value (0: none, the paper's)",
+                            flag="jacobian-time-weight")
 
 
 @dataclass

@@ -13,6 +13,7 @@ ESTIMATORS = ("hutchinson", "exact")
 PROBES = ("gaussian", "rademacher")
 PENALTIES = ("frobenius", "divergence")
 TIMES = ("uniform", "shared")
+TARGETS = ("velocity", "endpoint")
 
 
 class JacobianRegularizer(nn.Module):
@@ -65,6 +66,22 @@ class JacobianRegularizer(nn.Module):
             ``lambda`` against the coordinate mean, a ``d`` times stronger
             penalty. The ``jacobian_norm_sq`` diagnostic is ``||J||_F^2``
             either way. Defaults to ``True``.
+        warmup_steps (int, optional): gradient steps over which ``lambda``
+            ramps linearly from 0 (:meth:`set_progress`). Defaults to 0.
+        target (str, optional): what is penalised. ``"velocity"`` is the
+            paper's ``||d u / d a_t||_F^2``. ``"endpoint"`` penalises the
+            Jacobian of the flow's endpoint prediction
+            ``a_1(a_t, t) = a_t + (1 - t) u(a_t, t)``, i.e.
+            ``||I + (1 - t) d u / d a_t||_F^2``: how much the predicted action
+            moves with the noise. It is zero for the ideal single-mode flow
+            ``u = (a_1 - a_t) / (1 - t)``, whose velocity Jacobian
+            ``-I / (1 - t)`` the velocity penalty fights hardest near t = 1.
+            Same single JVP: ``E_z ||z + (1 - t) J z||^2``. Frobenius only.
+            Defaults to ``"velocity"``.
+        time_power (float, optional): weights each sample's penalty by
+            ``(1 - t)^p``; 2 makes the velocity penalty ``(1 - t)^2 ||J||^2``,
+            which vanishes where the flow must contract. Defaults to 0 (no
+            weight, the paper's).
 
     The velocity function handed to :meth:`penalty_per_sample` must act on each
     row of its batch independently (no batch norm), as an MLP does. If it has a
@@ -84,6 +101,8 @@ class JacobianRegularizer(nn.Module):
         batch_fraction: float = 1.0,
         per_coordinate: bool = True,
         warmup_steps: int = 0,
+        target: str = "velocity",
+        time_power: float = 0.0,
     ) -> None:
         super().__init__()
         if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
@@ -95,6 +114,7 @@ class JacobianRegularizer(nn.Module):
             ("probe", probe, PROBES),
             ("penalty", penalty, PENALTIES),
             ("time", time, TIMES),
+            ("target", target, TARGETS),
         ):
             if value not in allowed:
                 raise ValueError(f"JacobianRegularizer: {name} must be one of {allowed}, got {value!r}")
@@ -114,6 +134,14 @@ class JacobianRegularizer(nn.Module):
             raise ValueError(f"JacobianRegularizer: per_coordinate must be True or False, got {per_coordinate!r}")
         if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
             raise ValueError(f"JacobianRegularizer: warmup_steps must be an integer >= 0, got {warmup_steps!r}")
+        if target == "endpoint" and penalty != "frobenius":
+            raise ValueError(f"JacobianRegularizer: target='endpoint' needs penalty='frobenius', got {penalty!r}")
+        if isinstance(time_power, bool) or not isinstance(time_power, (int, float)) or not (
+            math.isfinite(time_power) and time_power >= 0
+        ):
+            raise ValueError(f"JacobianRegularizer: time_power must be a finite number >= 0, got {time_power!r}")
+        self.target = target
+        self.time_power = float(time_power)
         self.warmup_steps = warmup_steps
         # lambda's share during the warm-up: a tensor, so changing it recompiles nothing; not
         # saved, since it follows from the step (set_progress), so old checkpoints still load
@@ -133,8 +161,13 @@ class JacobianRegularizer(nn.Module):
             return torch.randn(shape, device=x.device, dtype=x.dtype)
         return torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1)
 
+    @property
+    def needs_time(self) -> bool:
+        """Whether the penalty depends on the flow time ``t`` (``target="endpoint"`` or ``time_power``)."""
+        return self.target == "endpoint" or self.time_power != 0
+
     def value_and_penalty(
-        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, time: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns ``fn(x)`` and the per-sample penalty from the same forward pass.
 
@@ -142,14 +175,26 @@ class JacobianRegularizer(nn.Module):
             fn: maps a batch ``[B, d]`` to ``[B, d]``, row by row; it may offer
                 ``fn.jvp(x, tangents)`` (see the class docstring).
             x: the point ``[B, d]`` where the Jacobian is taken.
+            time: the flow time ``t`` of each row (``[B]`` or ``[B, 1]``); needed
+                when :attr:`needs_time` (the endpoint target, a time weight).
 
         Returns:
             ``(fn(x), penalty)`` with ``penalty`` of shape ``[B]``, an estimate
-            of ``||d fn / d x||_F^2`` (or ``(tr d fn / d x)^2``), differentiable
-            with respect to the parameters inside ``fn``.
+            of ``||d fn / d x||_F^2`` (or ``(tr d fn / d x)^2``; with
+            ``target="endpoint"`` of ``||I + (1 - t) d fn / d x||_F^2``), times
+            ``(1 - t)^time_power``, differentiable with respect to the
+            parameters inside ``fn``.
         """
         if x.ndim != 2:
             raise ValueError(f"JacobianRegularizer: expected x of shape [B, d], got {tuple(x.shape)}")
+        remaining = None
+        if self.needs_time:
+            if time is None or time.numel() != x.shape[0]:
+                raise ValueError(
+                    f"JacobianRegularizer: target={self.target!r}, time_power={self.time_power} needs the time of "
+                    f"each of the {x.shape[0]} rows, got {None if time is None else tuple(time.shape)}"
+                )
+            remaining = 1 - time.reshape(-1)  # [B]: 1 - t
         if self.estimator == "exact":
             eye = torch.eye(x.shape[-1], device=x.device, dtype=x.dtype)
             tangents = eye.unsqueeze(1).expand(-1, *x.shape)  # [d, B, d]: e_k per row
@@ -163,21 +208,27 @@ class JacobianRegularizer(nn.Module):
                 f"JacobianRegularizer: fn must map [B, d] to [B, d], got {tuple(x.shape)} -> {tuple(value.shape)}"
             )
         if self.penalty == "frobenius":
+            if self.target == "endpoint":  # (I + (1 - t) J) z: the endpoint prediction's JVP
+                jz = tangents + remaining.unsqueeze(-1) * jz
             # Exact: sum of squared columns; Hutchinson: mean of ||J z||^2.
             sq = jz.square().sum(-1)
-            return value, sq.sum(0) if self.estimator == "exact" else sq.mean(0)
-        if self.estimator == "exact":
-            return value, torch.einsum("kbk->b", jz).square()
-        quad = (tangents * jz).sum(-1)  # [P, B]: z^T J z, each unbiased for tr J
-        total = quad.sum(0)
-        pairs = self.num_probes * (self.num_probes - 1)
-        return value, (total.square() - quad.square().sum(0)) / pairs
+            penalty = sq.sum(0) if self.estimator == "exact" else sq.mean(0)
+        elif self.estimator == "exact":
+            penalty = torch.einsum("kbk->b", jz).square()
+        else:
+            quad = (tangents * jz).sum(-1)  # [P, B]: z^T J z, each unbiased for tr J
+            total = quad.sum(0)
+            pairs = self.num_probes * (self.num_probes - 1)
+            penalty = (total.square() - quad.square().sum(0)) / pairs
+        if self.time_power:
+            penalty = penalty * remaining.pow(self.time_power)
+        return value, penalty
 
     def penalty_per_sample(
-        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor
+        self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, time: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Per-sample estimate ``[B]`` of ``||d fn / d x||_F^2`` (or ``(tr J)^2``)."""
-        return self.value_and_penalty(fn, x)[1]
+        """Per-sample estimate ``[B]`` of the penalty (see :meth:`value_and_penalty`)."""
+        return self.value_and_penalty(fn, x, time)[1]
 
     def loss_weight(self, action_dim: int) -> float | torch.Tensor:
         """The factor on the mean penalty in the loss: ``lambda``, or ``lambda / d``
@@ -209,6 +260,8 @@ class JacobianRegularizer(nn.Module):
             f"probe={self.probe!r}, penalty={self.penalty!r}, time={self.time!r}, "
             f"batch_fraction={self.batch_fraction}, per_coordinate={self.per_coordinate}"
             + (f", warmup_steps={self.warmup_steps}" if self.warmup_steps else "")
+            + (f", target={self.target!r}" if self.target != "velocity" else "")
+            + (f", time_power={self.time_power}" if self.time_power else "")
         )
 
 

@@ -205,7 +205,7 @@ class PQLLoss(FQLLoss):
             velocity_fn = self._velocity_fn(self._flow_td(tensordict, time), action.shape)
             flat = interpolant.reshape(-1, action.shape[-1])
             if fused:
-                velocity, penalty = regularizer.value_and_penalty(velocity_fn, flat)
+                velocity, penalty = regularizer.value_and_penalty(velocity_fn, flat, time)
             else:
                 velocity, penalty = velocity_fn(flat), None
         error = (velocity.reshape(action.shape) - (action - noise)).square().mean(-1)
@@ -243,7 +243,7 @@ class PQLLoss(FQLLoss):
         point, _, time, _ = self._interpolant(sub_action, beta_time=regularizer.time == "shared")
         sub_td = self._flow_td(tensordict, time, rows=used)
         with self.flow_policy_params.to_module(self.flow_policy):
-            penalty = regularizer.penalty_per_sample(self._velocity_fn(sub_td, sub_action.shape), point)
+            penalty = regularizer.penalty_per_sample(self._velocity_fn(sub_td, sub_action.shape), point, time)
         metadata = self._pde_terms(regularizer.spread(penalty, rows), tensordict, action)
         return metadata.pop("loss_pde"), metadata
 
