@@ -1,17 +1,19 @@
 """Update-step speed of PQL's settings against torchrl's FQLLoss, side by side.
 
-One full update = loss forward, backward, optimizer step and target update.
-Contenders are timed in alternation (round-robin, a few steps each) so that
-they share the machine's state; the figure quoted is the median over rounds.
+One full update = loss forward, backward, optimizer step and target update: the
+package's own ``torchrl_pql.make_update`` (what training runs). Contenders are timed
+in alternation (round-robin, a few steps each) so that they share the machine's
+state; the figure quoted is the median over rounds.
 
+    python benchmarks/speed.py --grid update --compile --jax   # the issue's rows: PQL, FQLLoss, the previous step, JAX
     python benchmarks/speed.py                       # the default grid (about 4 min on 2 cores)
-    python benchmarks/speed.py --profile quick       # cube-single shapes only
-    python benchmarks/speed.py --compile             # also torch.compile'd losses
-    python benchmarks/speed.py --device cuda         # on a GPU
-    python benchmarks/speed.py --device cuda --compile --compile-mode reduce-overhead   # + CUDA graphs
-    python benchmarks/speed.py --jax                 # also FQL in JAX (benchmarks/jax_fql.py)
+    python benchmarks/speed.py --grid quick          # cube-single shapes only
+    python benchmarks/speed.py --compile             # the update compiled whole
+    python benchmarks/speed.py --profile             # where a step's time goes, per part
+    python benchmarks/speed.py --device cuda --compile --cudagraphs --jax   # on a GPU (speed-cuda.*)
 
-Writes ``benchmarks/results/speed-<profile>.json`` and ``.md``.
+Writes ``benchmarks/results/speed-<grid>[-compile][-jax].json`` and ``.md``
+(``speed-cuda.*`` on a GPU, ``speed-profile.*`` with ``--profile``).
 """
 from __future__ import annotations
 
@@ -36,9 +38,11 @@ from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_
 from torchrl_pql.config import COMPILE_MODES
 from torchrl_pql.study import hardware
 from torchrl_pql.trainer import flush_denormals
+from torchrl_pql.update import make_update
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
-SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256)}
+SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256), "embedded": (128, 128), "small": (64, 64)}
+PREVIOUS = "pql default, previous step (compiled loss; eager backward, Adam, target; 2 host reads)"
 SETTINGS = {
     "fql (torchrl FQLLoss)": None,
     "pql no regularizer": dict(jacobian_regularizer=None),
@@ -52,11 +56,16 @@ SETTINGS = {
     # FQL's own activation (flax's tanh GELU) instead of the exact GELU our networks use.
     "fql (torchrl FQLLoss), tanh GELU": dict(loss="fql", activation="gelu_tanh"),
     "pql default, tanh GELU": dict(activation="gelu_tanh"),
+    # The release before make_update: only the loss compiled, the rest eager, the finite checks on the host.
+    PREVIOUS: dict(step="previous"),
 }
 COMPILE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]
 QUICK_SETTINGS = [*COMPILE_SETTINGS, "pql hutchinson 1, 1/4 of the batch", "fql (torchrl FQLLoss), tanh GELU", "pql default, tanh GELU"]
-PROFILES = {
+UPDATE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", PREVIOUS]
+GRIDS = {
     # (size, shape, batch, settings)
+    "update": [(size, "cube-single", batch, UPDATE_SETTINGS)
+               for size, batch in (("cpu", 256), ("paper", 256), ("small", 64), ("embedded", 256))],
     "quick": [("cpu", "cube-single", 256, QUICK_SETTINGS), ("paper", "cube-single", 256, QUICK_SETTINGS)],
     "default": [
         ("paper", "cube-single", 256, None),
@@ -85,10 +94,11 @@ def make_batch(batch, obs, act, device):
 
 
 class Contender:
-    def __init__(self, name, setting, hidden, obs, act, device, compile_loss, compile_mode="default"):
+    def __init__(self, name, setting, hidden, obs, act, device, compile_loss, compile_mode="default", cudagraphs=False):
         torch.manual_seed(0)
         setting = {"loss": "fql"} if setting is None else dict(setting)
         fql = setting.pop("loss", None) == "fql"
+        self.previous = setting.pop("step", None) == "previous"
         nets = make_pql_networks(obs, act, hidden_sizes=hidden, activation=setting.pop("activation", "gelu"), device=device)
         if fql:
             self.loss = FQLLoss(*nets, alpha=300.0)
@@ -96,16 +106,28 @@ class Contender:
             self.loss = PQLLoss(*nets, alpha=300.0, time_sampler=BetaTimeSampler(3.0), **setting)
         self.loss.make_value_estimator(gamma=0.99)
         self.name = name
-        # The fused kernel, as the training loop uses (torchrl_pql.trainer.build_optimizer).
-        self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4, fused=True)
+        # The fused kernel, as training uses (torchrl_pql.trainer.build_optimizer).
+        self.optim = torch.optim.Adam(self.loss.parameters(), 3e-4, fused=True, capturable=cudagraphs)
         self.updater = SoftUpdate(self.loss, tau=0.005)
-        self.forward = torch.compile(self.loss, mode=compile_mode) if compile_loss else self.loss
+        if self.previous:
+            self.forward = torch.compile(self.loss, mode=compile_mode) if compile_loss else self.loss
+        else:
+            self.update = make_update(self.loss, self.optim, self.updater, compile=compile_loss, mode=compile_mode,
+                                      cudagraphs=cudagraphs and not self.previous)
 
     def step(self, batch):
+        if not self.previous:
+            return self.update(batch)
+        # the previous release's GuardedOptimizationStepper: two host reads per step
         out = self.forward(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        if not torch.isfinite(total):
+            raise RuntimeError("not finite")
         self.optim.zero_grad(set_to_none=True)
         total.backward()
+        norm = torch.nn.utils.get_total_norm([p.grad for p in self.loss.parameters() if p.grad is not None])
+        if not torch.isfinite(norm):
+            raise RuntimeError("not finite")
         self.optim.step()
         self.updater.step()
 
@@ -149,6 +171,13 @@ class FlopCount(TorchDispatchMode):
 
     total = 0
 
+    @classmethod
+    def of(cls, contender, batch) -> float:
+        """FLOPs of one eager step of ``contender``."""
+        with cls() as counter:
+            contender.step(batch)
+        return counter.total
+
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         out = func(*args, **kwargs)
@@ -180,7 +209,8 @@ def sync(device):
 def run_case(size, shape, batch_size, names, args):
     obs, act = SHAPES[shape]
     names = names or (COMPILE_SETTINGS if args.compile else list(SETTINGS))
-    contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile, args.compile_mode) for n in names]
+    contenders = [Contender(n, SETTINGS[n], SIZES[size], obs, act, args.device, args.compile, args.compile_mode, args.cudagraphs)
+                  for n in names]
     if args.jax:
         contenders.append(JaxContender(SIZES[size], obs, act, batch_size))
         names = [*names, JAX_FQL]
@@ -213,6 +243,153 @@ def run_case(size, shape, batch_size, names, args):
     return rows
 
 
+PARTS = ("sample", "forward", "backward", "optimizer", "target update", "hooks and logging")
+
+
+def time_parts(size, compiled, args, steps):
+    """Milliseconds per part of one training step of PQL's default, each part timed on its own
+    (between synchronisations), medians over ``steps``: sampling from the trainer's replay buffer,
+    the loss forward (compiled, when asked, as the previous release did), its backward, the fused
+    Adam step, the Polyak update, and the trainer's hooks and logging (a training step through
+    ``make_trainer`` less a bare sample-and-update step)."""
+    obs, act = SHAPES["cube-single"]
+    contender = Contender("parts", dict(step="previous"), SIZES[size], obs, act, args.device, compiled)
+    buffer = synthetic_buffer(obs, act, args.device)
+    parts = {name: [] for name in PARTS[:-1]}
+    for index in range(steps + 3):
+        marks = [time.perf_counter()]
+        batch = buffer.sample(256)
+        for stage in range(4):
+            if stage == 0:
+                out = contender.forward(batch)
+                total = sum(v for k, v in out.items() if k.startswith("loss_"))
+            elif stage == 1:
+                contender.optim.zero_grad(set_to_none=True)
+                total.backward()
+            elif stage == 2:
+                contender.optim.step()
+            else:
+                contender.updater.step()
+            sync(args.device)
+            marks.append(time.perf_counter())
+        sync(args.device)
+        marks.append(time.perf_counter())
+        if index >= 3:  # after compilation and warm-up
+            for name, start, end in zip(parts, marks[:-1], marks[1:]):
+                parts[name].append(1000 * (end - start))
+    medians = {name: statistics.median(values) for name, values in parts.items()}
+    medians["hooks and logging"] = trainer_overhead_ms(size, compiled, args)
+    if args.device != "cpu":
+        return medians, float("nan")
+    return medians, FlopCount.of(Contender("flops", dict(step="previous"), SIZES[size], obs, act, "cpu", False), batch)
+
+
+def synthetic_buffer(obs, act, device):
+    """The trainer's replay buffer (``torchrl_pql.online.make_replay_buffer``) over 100k synthetic rows."""
+    sys.path.insert(0, str(pathlib.Path(__file__).parent.parent / "tests"))
+    from helpers import synthetic_dataset
+
+    from torchrl_pql.online import make_replay_buffer
+
+    return make_replay_buffer(synthetic_dataset(n=100_000, obs=obs, act=act), online_capacity=0, balanced=False,
+                              device=device)
+
+
+def trainer_overhead_ms(size, compiled, args, steps=300):
+    """A training step through ``torchrl_pql.trainer.make_trainer`` less a bare step (sample and the
+    same update), per step, medians of 3 alternating rounds."""
+    import tempfile
+
+    sys.path.insert(0, str(pathlib.Path(__file__).parent.parent / "tests"))
+    from helpers import synthetic_dataset
+
+    from torchrl_pql.config import PQLConfig, apply
+    from torchrl_pql.trainer import make_trainer
+
+    obs, act = SHAPES["cube-single"]
+    data = synthetic_dataset(n=100_000, obs=obs, act=act)
+    base = {"networks.hidden_sizes": list(SIZES[size]), "trainer.compile": compiled, "eval.episodes": 0,
+            "logger.backend": "none", "logger.progress": False, "logger.interval": 1000,
+            "trainer.checkpoint_interval": 10**9, "trainer.steps": steps + 5, "trainer.device": args.device,
+            "optim.name": "adam", "loss.alpha": 300.0}
+    trained, bare = [], []
+    for _ in range(3):
+        with tempfile.TemporaryDirectory() as run_dir:
+            trainer = make_trainer(apply(PQLConfig(), {**base, "trainer.run_dir": run_dir}), data, log=lambda m: None)
+            times = {}
+            trainer.register_op("post_optim", lambda: times.setdefault(trainer.completed_steps, time.perf_counter()))
+            trainer.train()
+            trained.append((times[steps + 5] - times[5]) / steps)
+            update, buffer = trainer.optimization_stepper.update, trainer.replay_buffer
+            for index in range(steps + 5):
+                if index == 5:
+                    start = time.perf_counter()
+                update(buffer.sample(256))
+            sync(args.device)
+            bare.append((time.perf_counter() - start) / steps)
+    return 1000 * (statistics.median(trained) - statistics.median(bare))
+
+
+def write_profile(args):
+    """``--profile``: the per-part table at ``[256, 256]`` and paper size, eager and compiled loss,
+    beside the whole step of ``make_update`` and the step's FLOP rate against the matmul rate."""
+    gflops = matmul_gflops(args.device)
+    rows = []
+    for size, steps in (("cpu", 60), ("paper", 15)):
+        for compiled in (False, True):
+            parts, flops = time_parts(size, compiled, args, steps)
+            obs, act = SHAPES["cube-single"]
+            whole = Contender("whole", dict(), SIZES[size], obs, act, args.device, compiled, args.compile_mode)
+            batch = make_batch(256, obs, act, args.device)
+            for _ in range(3):
+                whole.step(batch)
+            sync(args.device)
+            times = []
+            for _ in range(steps):
+                start = time.perf_counter()
+                whole.step(batch)
+                sync(args.device)
+                times.append(1000 * (time.perf_counter() - start))
+            row = {"size": size, "compiled": compiled, "parts_ms": parts, "gflop_per_step": flops / 1e9,
+                   "update_ms": statistics.median(times)}
+            rows.append(row)
+            print(size, "compiled" if compiled else "eager", {k: round(v, 2) for k, v in parts.items()},
+                  f"make_update {row['update_ms']:.1f} ms", flush=True)
+    result = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": f"{hardware(args.device)}, {torch.get_num_threads()} threads",
+        "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,
+        "command": shlex.join(["python", "benchmarks/speed.py", *sys.argv[1:]]),
+        "device": args.device, "matmul_gflops": gflops, "rows": rows,
+    }
+    lines = [
+        "# Where a PQL training step's time goes",
+        "",
+        f"- machine: {result['machine']}; large float32 matmul {gflops:.0f} GFLOP/s",
+        f"- versions: torch {result['torch']}, torchrl {result['torchrl']}, tensordict {result['tensordict']}",
+        f"- command: `{result['command']}`",
+        "- PQL default (lambda 0.015, Beta(3, 3), alpha 300), obs 28, action 5, batch 256; each part timed on its own",
+        "  between synchronisations, medians; 'loss compiled' compiles the loss alone (the previous release's step);",
+        "  `make_update` is the whole step as training now runs it (compiled whole in the 'loss compiled' rows);",
+        "  hooks and logging: a step through `make_trainer` less a bare sample-and-update step",
+        "",
+        "| size | loss | " + " | ".join(PARTS) + " | sum of parts | `make_update` step | GFLOP/step | % of matmul rate |",
+        "|---|---|" + "---:|" * (len(PARTS) + 4),
+    ]
+    for r in rows:
+        parts = r["parts_ms"]
+        total = sum(parts.values())
+        rate = r["gflop_per_step"] / (total / 1000) / gflops * 100
+        lines.append(f"| `{list(SIZES[r['size']])}` | {'compiled' if r['compiled'] else 'eager'} | "
+                     + " | ".join(f"{parts[p]:.2f} ({parts[p] / total:.0%})" for p in PARTS)
+                     + f" | {total:.1f} ms | {r['update_ms']:.1f} ms | {r['gflop_per_step']:.2f} | {rate:.0f} |")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "speed-profile.json").write_text(json.dumps(result, indent=2))
+    (out / "speed-profile.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def to_markdown(result):
     lines = [
         f"# Update-step speed ({result['profile']})",
@@ -240,15 +417,17 @@ def to_markdown(result):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--profile", choices=sorted(PROFILES), default="default")
+    parser.add_argument("--grid", choices=sorted(GRIDS), default="default")
+    parser.add_argument("--profile", action="store_true",
+                        help="instead of the grid: where a step's time goes, per part, at [256, 256] and paper size")
+    parser.add_argument("--cudagraphs", action="store_true", help="capture the update in a CUDA graph (CUDA only)")
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--compile", action="store_true")
     parser.add_argument(
-        "--compile-mode", default="default", choices=COMPILE_MODES,
-        help="torch.compile mode (reduce-overhead: CUDA graphs on a GPU)",
+        "--compile-mode", default="default", choices=COMPILE_MODES, help="torch.compile mode",
     )
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--jax", action="store_true", help="also time FQL in JAX (needs jax; CPU only)")
@@ -263,16 +442,25 @@ def main():
     flushed = flush_denormals() if args.flush_denormal else 0.0  # before any parallel work
     if args.jax:
         if args.device != "cpu":
-            parser.error("--jax times JAX on the CPU only; drop --device or --jax")
+            import jax
+
+            if jax.default_backend() != "gpu":
+                parser.error(f"--jax with --device {args.device}: JAX's backend here is {jax.default_backend()!r}, "
+                             "not 'gpu' (install jax[cuda12]), or drop --jax")
         sys.path.insert(0, str(pathlib.Path(__file__).parent))
     rows = []
-    for size, shape, batch, names in PROFILES[args.profile]:
+    if args.cudagraphs and args.device == "cpu":
+        parser.error("--cudagraphs needs --device cuda")
+    if args.profile:
+        return write_profile(args)
+    for size, shape, batch, names in GRIDS[args.grid]:
         case = run_case(size, shape, batch, names, args)
         rows += case
         for r in case:
             print(f"{size:>5} {shape:>11} b{batch:<5} {r['setting']:<36} {r['ms_per_step']:8.1f} ms  {r['steps_per_s']:6.1f}/s  x{r['ratio_to_fql']:.2f}", flush=True)
     result = {
-        "profile": args.profile + ("-compile" if args.compile else "") + ("-jax" if args.jax else "") + ("" if args.device == "cpu" else f"-{args.device}"),
+        "profile": (args.grid + ("-compile" if args.compile else "") + ("-jax" if args.jax else "")
+                    if args.device == "cpu" else "cuda"),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": f"{hardware(args.device)}, {torch.get_num_threads()} threads",  # by its properties, never its name
         "torch": torch.__version__, "torchrl": torchrl.__version__, "tensordict": tensordict.__version__,

@@ -42,14 +42,15 @@ def rows_of(data) -> set:
 
 
 def spy_on_loss_batches(trainer) -> list:
-    """The observations of every batch the loss is given, in step order."""
-    batches, compute = [], trainer.compute_loss
+    """The observations of every batch the loss is given (by the trainer's update step), in step order."""
+    stepper = trainer.optimization_stepper
+    batches, step = [], stepper.step
 
-    def spy(batch, *args, **kwargs):
+    def spy(trainer, batch):
         batches.append(batch["observation"].clone())
-        return compute(batch, *args, **kwargs)
+        return step(trainer, batch)
 
-    trainer.compute_loss = spy
+    stepper.step = spy
     return batches
 
 

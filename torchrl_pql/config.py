@@ -158,8 +158,9 @@ class TrainerConfig:
     keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)")
     run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go")
     threads: Optional[int] = arg(None, "torch CPU threads")
-    compile: bool = arg(False, "torch.compile the loss (eager if inductor fails)")
+    compile: bool = arg(False, "torch.compile the whole update: loss, backward, optimizer and target step (eager if inductor fails)")
     compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES)
+    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)")
     flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)")
 
 
@@ -236,9 +237,11 @@ def validate(cfg: PQLConfig) -> None:
     import torch
 
     try:
-        torch.device(cfg.trainer.device)
+        device = torch.device(cfg.trainer.device)
     except RuntimeError as err:
         raise ValueError(f"config: trainer.device {cfg.trainer.device!r} is not a torch device ({err})") from None
+    if cfg.trainer.cudagraphs and device.type != "cuda":
+        raise ValueError(f"config: trainer.cudagraphs needs a CUDA trainer.device, got {cfg.trainer.device!r}")
 
 
 def get(cfg, path: str):

@@ -2,8 +2,9 @@
 
 Each has a test of what torchrl does alone (``tests/test_hooks.py``):
 
-- :class:`GuardedOptimizationStepper`: stops before the optimizer step on a NaN/inf
-  loss term or gradient norm, naming it and the step;
+- :class:`UpdateStepper`: one compiled update per step (``torchrl_pql.update``); a NaN/inf
+  loss term or gradient norm is skipped on the device and stops the run at the next log row
+  or checkpoint, naming it and the step;
 - :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
   losses) to the logger, the progress bar and ``metrics.json``;
 - :class:`StepEvaluatorHook`: torchrl's ``EvaluatorHook`` counted in gradient
@@ -40,37 +41,42 @@ class ResumeMismatch(ValueError):
     :func:`restore_latest` stops on it instead of trying an older one)."""
 
 
-class GuardedOptimizationStepper(OptimizationStepper):
-    """One update as torchrl's ``DefaultOptimizationStepper`` does it (backward of the sum of
-    the ``loss_*`` terms, optimizer step, zero_grad), with no clipping, that stops *before*
-    the optimizer step when a loss term or the gradient norm is NaN or infinite, naming
-    it and the step: no such value reaches the parameters or a checkpoint.
+class UpdateStepper(OptimizationStepper):
+    """The trainer's optimization step as one :func:`~torchrl_pql.update.make_update` call: loss,
+    backward, optimizer step and target update, compiled whole when asked, with no host read.
 
-    The gradient norm is torch's fused ``get_total_norm`` (torchrl's default sums
-    per-parameter squares in Python, about 5% of a step at ``[256, 256]``;
-    ``benchmarks/trainer_overhead.py`` measures the trainer against a bare loop).
+    torchrl's ``DefaultOptimizationStepper`` reads the gradient norm on the host every step
+    (``float(gn)``) and lets a NaN reach the parameters (``tests/test_hooks.py`` shows it). Here a
+    non-finite step is skipped on the device, and the device's record of the first one is read
+    every ``check_every`` steps (the log rows), at the last step and before every checkpoint
+    (:meth:`check`, called by :class:`~torchrl_pql.trainer.PQLTrainer`), raising
+    :class:`NonFiniteError` with the step and the term: no such value reaches the parameters,
+    a log row or a checkpoint.
     """
 
-    def _fail(self, trainer, message: str):
-        trainer.request_stop("non-finite value")  # no final evaluation on the way out
-        raise NonFiniteError(f"step {trainer.completed_steps}: {message} (not finite)")
+    def __init__(self, update, *, check_every: int, last_step: int) -> None:
+        self.update, self.check_every, self.last_step = update, check_every, last_step
+
+    def setup(self) -> None:
+        self.update.start_at(self._trainer.completed_steps)
 
     def step(self, trainer, sub_batch):
-        losses = trainer.compute_loss(sub_batch)
-        keys = [key for key in losses.keys() if key.startswith("loss")]
-        total = sum(losses.get(key) for key in keys)
-        if not torch.isfinite(total):
-            key = next(k for k in keys if not torch.isfinite(losses.get(k)).all())
-            self._fail(trainer, f"loss {key!r} is {losses.get(key).detach().flatten()[:4].tolist()}")
-        total.backward()
-        params = [p for group in trainer.optimizer.param_groups for p in group["params"] if p.grad is not None]
-        norm = torch.nn.utils.get_total_norm([p.grad for p in params])
-        if not torch.isfinite(norm):
-            self._fail(trainer, f"'gradient norm' is {norm.flatten().tolist()}")
-        trainer.optimizer.step()
-        trainer.optimizer.zero_grad(set_to_none=True)
-        losses.set("grad_norm", norm)
-        return losses.detach()
+        losses = self.update(sub_batch)
+        step = trainer.completed_steps
+        if step % self.check_every == 0 or step >= self.last_step:
+            self.check(trainer)
+        return losses
+
+    def check(self, trainer) -> None:
+        try:
+            self.update.check()
+        except NonFiniteError:
+            trainer.request_stop("non-finite value")  # no final evaluation on the way out
+            raise
+
+    def register(self, trainer, name: str = "optimization_stepper") -> None:
+        super().register(trainer, name)
+        trainer.register_op("setup", self.setup)
 
 
 class TrainLog(TrainerHookBase):
@@ -251,7 +257,7 @@ def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=pri
 
 __all__ = [
     "BestCheckpointRotation",
-    "GuardedOptimizationStepper",
+    "UpdateStepper",
     "Interrupted",
     "NonFiniteError",
     "ResumeMismatch",

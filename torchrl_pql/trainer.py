@@ -17,6 +17,7 @@ import warnings
 import torch
 from torchrl.checkpoint import Checkpoint
 from torchrl.objectives import SoftUpdate
+from torchrl.objectives.utils import TargetNetUpdater
 from torchrl.trainers.algorithms import OfflineToOnlineTrainer
 
 from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
@@ -24,16 +25,17 @@ from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
 from torchrl_pql.hooks import (
     BestCheckpointRotation,
-    GuardedOptimizationStepper,
     Interrupted,
     NonFiniteError,
     StepEvaluatorHook,
     TrainLog,
+    UpdateStepper,
     restore_latest,
 )
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
+from torchrl_pql.update import Update, make_update
 
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
 
@@ -67,10 +69,58 @@ def build_loss(cfg: PQLConfig, dataset: OfflineDataset) -> PQLLoss:
 
 
 def build_optimizer(cfg: PQLConfig, loss: PQLLoss) -> torch.optim.Optimizer:
-    """Adam or AdamW; the fused kernel on CPU and CUDA (same update rule, one pass over the parameters)."""
+    """Adam or AdamW; the fused kernel on CPU and CUDA (same update rule, one pass over the parameters,
+    and a non-finite step skipped on the device); capturable for CUDA graphs."""
     cls = torch.optim.AdamW if cfg.optim.name == "adamw" else torch.optim.Adam
     fused = torch.device(cfg.trainer.device).type in ("cpu", "cuda")
-    return cls(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=fused or None)
+    return cls(loss.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, fused=fused or None,
+               capturable=cfg.trainer.cudagraphs)
+
+
+class PQLTrainer(OfflineToOnlineTrainer):
+    """torchrl's ``OfflineToOnlineTrainer`` whose optimization step is one
+    :func:`~torchrl_pql.update.make_update` call (:class:`~torchrl_pql.hooks.UpdateStepper`).
+
+    Three gaps of torchrl 0.15, each closed here in one place:
+
+    - ``OfflineToOnlineTrainer`` takes no ``optimization_stepper`` argument (its base ``Trainer``
+      does): the stepper is set after construction (upstream: pass it through);
+    - ``SACTrainer`` runs ``target_net_updater.step()`` after every step, with no way for a stepper
+      that updates the targets itself to say so: the trainer holds a :class:`TargetUpdatedInStep`
+      (upstream: let a stepper declare that it updates the targets);
+    - a checkpoint is written only after the stepper has read the device's record of non-finite
+      steps (:meth:`save_trainer`; upstream: a ``pre_save`` hook stage).
+    """
+
+    def __init__(self, *, update: Update, check_every: int, **kwargs) -> None:
+        target = kwargs.pop("target_net_updater")
+        super().__init__(target_net_updater=TargetUpdatedInStep(target), **kwargs)
+        total = kwargs.get("offline_steps", 0) + kwargs.get("total_frames", 0)
+        self.optimization_stepper = UpdateStepper(update, check_every=check_every, last_step=total)
+        self.optimization_stepper.register(self)
+
+    def save_trainer(self, force_save: bool = False) -> None:
+        # torchrl calls this only when a checkpoint is due (at the interval, on a signal, at the end)
+        if isinstance(self.optimization_stepper, UpdateStepper):
+            self.optimization_stepper.check(self)
+        super().save_trainer(force_save=force_save)
+
+
+class TargetUpdatedInStep(TargetNetUpdater):
+    """Stands in for the trainer's target updater when the update itself steps it: its ``step`` does
+    nothing, and its state (saved under the trainer's ``target_net_updater``) is the real one's."""
+
+    def __init__(self, updater: TargetNetUpdater) -> None:  # no super().__init__: nothing to discover
+        self.updater = updater
+
+    def step(self) -> None:
+        pass
+
+    def state_dict(self):
+        return self.updater.state_dict()
+
+    def load_state_dict(self, state_dict) -> None:
+        self.updater.load_state_dict(state_dict)
 
 
 def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
@@ -113,8 +163,6 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> Offli
     """
     run_dir = _run_dir(cfg)
     loss = build_loss(cfg, dataset)
-    if cfg.trainer.compile:
-        loss.compile(mode=cfg.trainer.compile_mode)  # in place: checkpoint keys are unchanged
     optimizer = build_optimizer(cfg, loss)
     logger = make_logger(cfg, run_dir)
     rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
@@ -127,16 +175,21 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> Offli
     return trainer
 
 
-def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> OfflineToOnlineTrainer:
+def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLTrainer:
     online = cfg.trainer.online_steps
     if online:
         make_torchrl_env(dataset)[0].close()  # fail now, not after the offline phase, if there is no environment
-    trainer = OfflineToOnlineTrainer(
+    target_updater = SoftUpdate(loss, tau=cfg.trainer.tau)
+    update = make_update(loss, optimizer, target_updater, compile=cfg.trainer.compile, mode=cfg.trainer.compile_mode,
+                         cudagraphs=cfg.trainer.cudagraphs)
+    trainer = PQLTrainer(
+        update=update,
+        check_every=cfg.logger.interval,
         loss_module=loss,
         optimizer=optimizer,
         replay_buffer=make_replay_buffer(dataset, online_capacity=online, balanced=cfg.data.balanced_sampling,
                                          device=cfg.trainer.device),
-        target_net_updater=SoftUpdate(loss, tau=cfg.trainer.tau),
+        target_net_updater=target_updater,
         offline_steps=cfg.trainer.steps,
         collector=collector_factory(dataset, loss.actor_network, device=cfg.trainer.device) if online else None,
         total_frames=online,
@@ -154,10 +207,6 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> Offl
         checkpoint_metadata=lambda t: _checkpoint_metadata(t, evaluation),
         auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
     )
-    # OfflineToOnlineTrainer takes no stepper argument in torchrl 0.15; the Trainer runs one when it is set
-    # (its own default optimizer hook then stays registered but unused).
-    trainer.optimization_stepper = GuardedOptimizationStepper()
-    trainer.optimization_stepper.register(trainer)
     total = cfg.trainer.steps + online
     train_log = TrainLog(trainer, interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
     train_log.register(trainer)
@@ -174,7 +223,7 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> Offl
         trainer.register_op("setup", lambda: regularizer.set_progress(trainer.completed_steps))
         trainer.register_op("post_optim", lambda: regularizer.set_progress(trainer.completed_steps))
     if cfg.trainer.compile:
-        trainer.register_op("setup", lambda: _warm_up_compiled(trainer, log))
+        trainer.register_op("setup", lambda: _warm_up_compiled(trainer, update, log))
     # The checkpoint's "replay_buffer" is the online transitions only (OfflineOnlineReplayBuffer.state_dict).
     trainer.train_log, trainer.evaluation, trainer.rotation = train_log, evaluation, rotation
     return trainer
@@ -186,24 +235,16 @@ def _checkpoint_metadata(trainer, evaluation) -> dict:
     return {"step": step, **({"eval_score": score} if score is not None else {})}
 
 
-def _warm_up_compiled(trainer: OfflineToOnlineTrainer, log) -> None:
-    """Compiles the loss (forward and the backward inductor builds lazily) on one batch
-    before training, outside the RNG stream and without an optimizer step; if inductor
-    cannot build (e.g. no C++ compiler), training goes on eagerly."""
-    loss = trainer.loss_module
+def _warm_up_compiled(trainer: PQLTrainer, update: Update, log) -> None:
+    """Compiles the update on one batch before training, leaving no trace (:meth:`Update.warm_up`);
+    if inductor cannot build (e.g. no C++ compiler), training goes on eagerly."""
     with torch.random.fork_rng(devices=[]):
         batch = trainer.replay_buffer.sample(trainer.batch_size).to(trainer.device or "cpu")
-        try:
-            out = loss(batch)
-            sum(out[k] for k in loss.out_keys).backward()
-        except torch._dynamo.exc.BackendCompilerFailed as err:
-            cause = getattr(err, "inner_exception", None) or err
-            reason = (str(cause).splitlines() or [""])[0][:200]
-            log(f"warning: torch.compile failed ({type(cause).__name__}: {reason}); training eagerly "
-                "(trainer.compile=false, or --no-compile, skips compiling)")
-            loss._compiled_call_impl = None  # nn.Module.compile has no public undo
-        finally:
-            trainer.optimizer.zero_grad(set_to_none=True)
+    reason = update.warm_up(batch)
+    update.start_at(trainer.completed_steps)
+    if reason is not None:
+        log(f"warning: torch.compile failed ({reason}); training eagerly "
+            "(trainer.compile=false, or --no-compile, skips compiling)")
 
 
 def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:

@@ -1,0 +1,170 @@
+import math
+
+import pytest
+import torch
+from torchrl.objectives import FQLLoss, SoftUpdate
+
+from helpers import ACT, OBS, make_batch
+from torchrl_pql import PQLLoss, make_pql_networks
+from torchrl_pql.hooks import NonFiniteError
+from torchrl_pql.update import make_update
+
+
+def build(seed=0, hidden=(32, 32), fused=True, loss_cls=PQLLoss):
+    torch.manual_seed(seed)
+    loss = loss_cls(*make_pql_networks(OBS, ACT, hidden_sizes=hidden), alpha=10.0)
+    loss.make_value_estimator(gamma=0.99)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3, fused=fused or None)
+    return loss, optimizer, SoftUpdate(loss, tau=0.005)
+
+
+def snapshot(loss):
+    return {k: v.detach().clone() for k, v in loss.state_dict().items()}
+
+
+def test_update_is_loss_backward_optimizer_and_target_step():
+    # make_update's step equals the same step written out by hand (torchrl's recipe).
+    batch = make_batch()
+    loss, optimizer, target = build()
+    update = make_update(loss, optimizer, target, compile=False)
+    torch.manual_seed(1)
+    out = update(batch.clone())
+
+    ref_loss, ref_optimizer, ref_target = build()
+    torch.manual_seed(1)
+    losses = ref_loss(batch.clone())
+    sum(losses[k] for k in ref_loss.out_keys).backward()
+    norm = torch.nn.utils.get_total_norm([p.grad for p in ref_loss.parameters() if p.grad is not None])
+    ref_optimizer.step()
+    ref_target.step()
+    for key in ref_loss.out_keys:
+        assert torch.equal(out[key], losses[key]), key
+    assert torch.equal(out["grad_norm"], norm)
+    mine, ref = snapshot(loss), snapshot(ref_loss)
+    assert all(torch.equal(mine[k], ref[k]) for k in ref)
+    assert not out["loss_flow"].requires_grad
+
+
+def test_no_host_synchronisation_between_boundaries(monkeypatch):
+    loss, optimizer, target = build()
+    update = make_update(loss, optimizer, target, compile=False)
+    batch = make_batch()
+    update(batch)  # the optimizer's state is made on the first step
+    reads = []
+    for name in ("item", "tolist", "__bool__", "__float__", "__int__", "__index__"):
+        original = getattr(torch.Tensor, name)
+
+        def counted(self, *args, _original=original, _name=name, **kwargs):
+            reads.append(_name)
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+    for _ in range(50):
+        update(batch)
+    monkeypatch.undo()
+    assert reads == []
+    update.check()  # the boundary's single read
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_a_non_finite_step_changes_nothing_and_is_named_at_the_boundary(fused):
+    loss, optimizer, target = build(fused=fused)
+    update = make_update(loss, optimizer, target, compile=False)
+    good, bad = make_batch(), make_batch()
+    bad["next", "reward"][3] = math.inf
+    update.start_at(10)
+    update(good)
+    update(good)
+    params = snapshot(loss)
+    moments = {k: v.clone() for k, v in optimizer.state[next(iter(loss.parameters()))].items()}
+    update(bad)  # step 13
+    after = snapshot(loss)
+    online = [k for k in params if not k.startswith("target_")]
+    assert all(torch.equal(params[k], after[k]) for k in online)  # the skipped step moved no weight
+    state = optimizer.state[next(iter(loss.parameters()))]
+    assert all(torch.equal(moments[k], state[k]) for k in moments)  # nor Adam's moments or step count
+    update(good)  # training goes on until the boundary reads the record
+    assert all(torch.isfinite(v).all() for v in snapshot(loss).values() if v.is_floating_point())
+    with pytest.raises(NonFiniteError, match=r"step 13: loss 'loss_qvalue' is \[inf\] \(not finite\)"):
+        update.check()
+
+
+def test_an_infinite_gradient_norm_is_named(monkeypatch):
+    loss, optimizer, target = build()
+    update = make_update(loss, optimizer, target, compile=False)
+    update(make_batch())
+    monkeypatch.setattr(torch.nn.utils, "get_total_norm", lambda grads: torch.tensor(math.inf))
+    update(make_batch())
+    with pytest.raises(NonFiniteError, match=r"step 2: 'gradient norm' is \[inf\]"):
+        update.check()
+
+
+def test_warm_up_leaves_no_trace():
+    batch = make_batch()
+    loss, optimizer, target = build()
+    update = make_update(loss, optimizer, target, compile=False)
+    params = snapshot(loss)
+    torch.manual_seed(3)
+    rng = torch.get_rng_state()
+    assert update.warm_up(batch, calls=3) is None
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert all(torch.equal(params[k], v) for k, v in snapshot(loss).items())
+    first = update(batch)
+
+    fresh_loss, fresh_optimizer, fresh_target = build()
+    torch.manual_seed(3)
+    fresh = make_update(fresh_loss, fresh_optimizer, fresh_target, compile=False)(batch)
+    for key in loss.out_keys:
+        assert torch.equal(first[key], fresh[key]), key
+    assert all(torch.equal(v, snapshot(fresh_loss)[k]) for k, v in snapshot(loss).items())
+
+
+def test_cudagraphs_need_cuda_and_a_capturable_optimizer():
+    loss, optimizer, target = build()
+    with pytest.raises(ValueError, match="cudagraphs=True needs the loss on a CUDA device"):
+        make_update(loss, optimizer, target, cudagraphs=True)
+
+
+def test_works_for_torchrls_fqlloss():
+    loss, optimizer, target = build(loss_cls=FQLLoss)
+    out = make_update(loss, optimizer, target, compile=False)(make_batch())
+    assert set(loss.out_keys) <= set(out.keys()) and "grad_norm" in out.keys()
+
+
+def _pseudo_noise(shape, *, dtype=None, device=None, uniform=False):
+    """A deterministic stand-in for a random draw: a function of the shape only."""
+    n = math.prod(shape)
+    base = torch.arange(n, dtype=dtype or torch.get_default_dtype(), device=device)
+    values = torch.sin(base * 0.7311 + n * 0.013).reshape(shape)
+    return 0.01 + 0.98 * (values + 1) / 2 if uniform else 1.7 * values
+
+
+class _PseudoBeta:
+    def __init__(self, alpha, beta):
+        self.dtype = alpha.dtype
+
+    def sample(self, shape):
+        return _pseudo_noise(tuple(shape), dtype=self.dtype, uniform=True)
+
+
+@pytest.mark.slow
+def test_compiled_update_matches_eager_over_200_steps(monkeypatch):
+    # Compiled code draws its random numbers in another order than eager code (inductor schedules
+    # the draws), so the draws are replaced by deterministic stand-ins, the same in both runs;
+    # then the losses and the weights agree to float rounding after 200 steps.
+    batches = [make_batch(seed=s) for s in range(4)]
+    monkeypatch.setattr(torch, "randn_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device))
+    monkeypatch.setattr(torch, "rand_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device, uniform=True))
+    monkeypatch.setattr(torch, "randn", lambda shape, device=None, dtype=None: _pseudo_noise(tuple(shape), dtype=dtype, device=device))
+    monkeypatch.setattr(torch.distributions, "Beta", _PseudoBeta)
+    results = []
+    for compile in (False, True):
+        loss, optimizer, target = build(hidden=(16, 16))
+        update = make_update(loss, optimizer, target, compile=compile)
+        history = [update(batches[i % 4]) for i in range(200)]
+        results.append(({k: torch.stack([h[k] for h in history]) for k in loss.out_keys}, snapshot(loss)))
+    (eager, eager_params), (compiled, compiled_params) = results
+    for key in eager:
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-3, atol=1e-5, msg=key)
+    for key in eager_params:
+        torch.testing.assert_close(compiled_params[key], eager_params[key], rtol=1e-3, atol=1e-5, msg=key)

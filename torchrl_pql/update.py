@@ -1,0 +1,178 @@
+"""One update per step, TorchRL's way: loss, backward, optimizer step and target update in one
+function, compiled whole, captured in a CUDA graph on a GPU, with no host synchronisation.
+
+torchrl's own recipes (``sota-implementations/iql/iql_offline.py``, SAC, TD3) write the update
+this way; :func:`make_update` is that function for any torchrl loss, plus the guarantee that no
+NaN or infinity reaches the parameters, checked on the device:
+
+- each step computes, on the device, whether every ``loss_*`` term and the gradient norm are
+  finite, and hands the answer to the fused Adam(W) kernel as its ``found_inf`` (as
+  ``torch.amp.GradScaler`` does): a non-finite step changes no parameter and no optimizer state;
+- the first such step, its term and the terms' values are recorded on the device;
+- the host reads that record only at a boundary (:meth:`Update.check`: a log row, a checkpoint,
+  the end), one synchronisation, and raises :class:`~torchrl_pql.hooks.NonFiniteError` naming
+  the step and the term.
+
+Between boundaries nothing reads a tensor on the host (``tests/test_update.py`` counts it).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_pql.hooks import NonFiniteError
+
+GRAD_NORM = "gradient norm"
+
+
+class Update:
+    """``update(batch) -> TensorDict`` of the loss outputs (detached) and ``grad_norm``.
+
+    Built by :func:`make_update`; see there. The guard's record is device state:
+    ``step`` counts the updates (set it with :meth:`start_at`), ``first_bad_step`` is the
+    1-based step of the first non-finite update (0: none yet).
+    """
+
+    def __init__(self, loss, optimizer, target_updater, *, compile: bool, mode: str, cudagraphs: bool,
+                 warmup: int) -> None:
+        self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
+        self.keys = [key for key in loss.out_keys if key.startswith("loss")]
+        params = [p for group in optimizer.param_groups for p in group["params"]]
+        device = params[0].device
+        self.fused = all(group.get("fused") for group in optimizer.param_groups)
+        self.step = torch.zeros((), dtype=torch.int64, device=device)
+        self.first_bad_step = torch.zeros((), dtype=torch.int64, device=device)
+        self.first_bad_term = torch.zeros((), dtype=torch.int64, device=device)
+        self.first_bad_values = torch.zeros(len(self.keys) + 1, device=device)
+        if self.fused:
+            # The fused Adam(W) kernel skips its whole update (parameters, moments, step count) where
+            # found_inf is 1: the optimizer reads this attribute at each step, as GradScaler sets it.
+            optimizer.found_inf = torch.zeros((), device=device)
+        self.compiled, self.cudagraphs, self.warmup = compile, cudagraphs, warmup
+        self._eager = self._update
+        function = self._update
+        if compile:
+            function = torch.compile(function, mode=mode)
+        if cudagraphs:
+            from tensordict.nn import CudaGraphModule
+
+            function = CudaGraphModule(function, warmup=warmup)
+        self._function = function
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        if self.cudagraphs:
+            torch.compiler.cudagraph_mark_step_begin()
+        return self._function(batch)
+
+    def _update(self, batch: TensorDictBase) -> TensorDictBase:
+        self.optimizer.zero_grad(set_to_none=True)
+        losses = self.loss(batch)
+        terms = [losses.get(key) for key in self.keys]
+        total = sum(term.sum() for term in terms)
+        total.backward()
+        grads = [p.grad for group in self.optimizer.param_groups for p in group["params"] if p.grad is not None]
+        norm = torch.nn.utils.get_total_norm(grads)
+        finite = torch.stack([*(torch.isfinite(term).all() for term in terms), torch.isfinite(norm)])
+        bad = ~finite.all()
+        if self.fused:
+            self.optimizer.found_inf.copy_(bad.float())
+            self.optimizer.step()
+        else:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
+            if not bad:
+                self.optimizer.step()
+        self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
+        self.step.add_(1)
+        first = bad & (self.first_bad_step == 0)
+        self.first_bad_step.copy_(torch.where(first, self.step, self.first_bad_step))
+        self.first_bad_term.copy_(torch.where(first, torch.argmin(finite.int()), self.first_bad_term))
+        values = torch.stack([*(term.detach().float().mean() for term in terms), norm.detach().float()])
+        self.first_bad_values.copy_(torch.where(first, values, self.first_bad_values))
+        out = losses.detach()
+        out.set("grad_norm", norm.detach())
+        return out
+
+    def start_at(self, step: int) -> None:
+        """The updates done so far (a resumed run's step): the next update is ``step + 1``."""
+        self.step.fill_(step)
+
+    def check(self) -> None:
+        """Raises :class:`NonFiniteError` if an update so far was non-finite: one host read."""
+        step = int(self.first_bad_step)
+        if not step:
+            return
+        index = int(self.first_bad_term)
+        value = float(self.first_bad_values[index])
+        name = f"loss {self.keys[index]!r}" if index < len(self.keys) else repr(GRAD_NORM)
+        raise NonFiniteError(f"step {step}: {name} is [{value}] (not finite); "
+                             "no parameter was changed by it or by any step after it")
+
+    def warm_up(self, batch: TensorDictBase, calls: int | None = None) -> str | None:
+        """Compiles (and, with CUDA graphs, captures) the update on ``batch`` before training, and
+        leaves no trace: the parameters, the optimizer's state, the guard and torch's RNG are as
+        before, in place (a captured graph keeps pointing at the same tensors).
+
+        ``calls`` defaults to one, or the CUDA graph's warm-up plus its capture. If inductor
+        cannot build (no C++ compiler, say), the update falls back to eager and the reason is
+        returned; otherwise None.
+        """
+        calls = calls or (self.warmup + 2 if self.cudagraphs else 1)
+        params = {key: value.clone() for key, value in self.loss.state_dict(keep_vars=True).items()}
+        before = {id(p): {k: v.clone() for k, v in state.items()} for p, state in self.optimizer.state.items()}
+        devices = [self.step.device] if self.step.device.type == "cuda" else []
+        reason = None
+        with torch.random.fork_rng(devices=devices):
+            try:
+                for _ in range(calls):
+                    self(batch)
+            except torch._dynamo.exc.BackendCompilerFailed as err:
+                cause = getattr(err, "inner_exception", None) or err
+                reason = f"{type(cause).__name__}: {(str(cause).splitlines() or [''])[0][:200]}"
+                self._function, self.compiled, self.cudagraphs = self._eager, False, False
+            finally:
+                with torch.no_grad():
+                    for key, value in self.loss.state_dict(keep_vars=True).items():
+                        value.copy_(params[key])
+                    for param, state in self.optimizer.state.items():
+                        saved = before.get(id(param), {})
+                        for key, value in state.items():
+                            if torch.is_tensor(value):  # a state made by the warm-up is a fresh one: zeros
+                                value.copy_(saved[key]) if key in saved else value.zero_()
+                    self.optimizer.zero_grad(set_to_none=not self.cudagraphs)
+                    self.first_bad_step.zero_()
+                    self.step.zero_()
+        return reason
+
+
+def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compile: bool = True,
+                mode: str = "default", cudagraphs: bool = False, warmup: int = 50) -> Update:
+    """One training update as one function: ``update(batch)`` does ``zero_grad``, the loss, the
+    backward of the sum of its ``loss_*`` terms, the optimizer step and ``target_updater.step()``,
+    and returns the detached loss outputs plus ``grad_norm``.
+
+    Args:
+        loss: a torchrl ``LossModule`` (:class:`~torchrl_pql.PQLLoss`, torchrl's ``FQLLoss``, ...).
+        optimizer: over the loss's parameters. With ``fused=True`` Adam or AdamW (what
+            ``torchrl-pql`` builds), a non-finite step is skipped on the device; other optimizers
+            read one flag on the host per step.
+        target_updater: torchrl's ``SoftUpdate`` (or any object with ``step()``).
+
+    Keyword Args:
+        compile (bool): ``torch.compile`` the whole update. Defaults to True.
+        mode (str): the compile mode. Defaults to ``"default"``.
+        cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the
+            optimizer with ``capturable=True``). Defaults to False.
+        warmup (int): eager calls before a CUDA graph is captured. Defaults to 50.
+
+    No update reads a tensor on the host; call :meth:`Update.check` at a boundary (a log row,
+    a checkpoint) to raise on the first non-finite step, named.
+    """
+    if cudagraphs:
+        device = next(iter(loss.parameters())).device
+        if device.type != "cuda":
+            raise ValueError(f"make_update: cudagraphs=True needs the loss on a CUDA device, it is on {device}")
+        if not all(group.get("capturable") for group in optimizer.param_groups):
+            raise ValueError("make_update: cudagraphs=True needs an optimizer built with capturable=True")
+    return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, warmup=warmup)
+
+
+__all__ = ["Update", "make_update"]
