@@ -1,9 +1,9 @@
-"""What torchrl's FQLTrainer (with PQL's hooks) costs over a bare update loop.
+"""What torchrl's trainer (PQLTrainer, with PQL's hooks) costs over a bare update loop.
 
-The bare loop is the hand-written loop this package had before it trained through
-torchrl: sample, loss, finite check, backward, gradient-norm check, fused Adam(W)
-step, Polyak update. Both run the same PQLLoss on the same batches, in alternating
-rounds in one process; the table gives median steps/s and the ratio.
+The bare loop samples the trainer's replay buffer and calls the same ``make_update``
+(loss, backward, fused Adam(W), Polyak update, the device-side finite check) that the
+trainer's ``UpdateStepper`` calls. Both run in alternating rounds in one process; the
+table gives median steps/s and the ratio.
 
     python benchmarks/trainer_overhead.py                        # embedded default's networks, compiled
     python benchmarks/trainer_overhead.py --hidden-sizes 512 512 512 512 --no-compile --steps 100
@@ -24,28 +24,22 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent.parent / "tests"))
 from helpers import synthetic_dataset  # noqa: E402
 
 from torchrl_pql.config import PQLConfig, apply  # noqa: E402
+from torchrl_pql.online import make_replay_buffer  # noqa: E402
 from torchrl_pql.trainer import build_loss, build_optimizer, flush_denormals, make_trainer  # noqa: E402
+from torchrl_pql.update import make_update  # noqa: E402
 
 
 def bare_loop(cfg, data, steps):
     loss = build_loss(cfg, data)
-    if cfg.trainer.compile:
-        loss.compile()
-    optimizer, updater = build_optimizer(cfg, loss), SoftUpdate(loss, tau=cfg.trainer.tau)
-    buffer = data.replay_buffer(cfg.data.batch_size)
+    optimizer = build_optimizer(cfg, loss)
+    update = make_update(loss, optimizer, SoftUpdate(loss, tau=cfg.trainer.tau), compile=cfg.trainer.compile)
+    buffer = make_replay_buffer(data, online_capacity=0, balanced=False)
     start = None
     for step in range(steps + 5):
         if step == 5:  # after compilation and warm-up
             start = time.perf_counter()
-        out = loss(buffer.sample())
-        losses = [out[k] for k in loss.out_keys]
-        assert torch.isfinite(torch.stack([v.detach() for v in losses])).all()
-        optimizer.zero_grad(set_to_none=True)
-        sum(losses).backward()
-        norm = torch.nn.utils.get_total_norm([p.grad for p in loss.parameters() if p.grad is not None])
-        assert torch.isfinite(norm)
-        optimizer.step()
-        updater.step()
+        update(buffer.sample(cfg.data.batch_size))
+    update.check()
     return steps / (time.perf_counter() - start)
 
 
@@ -76,10 +70,10 @@ def main():
         "logger.backend": "none", "logger.progress": False, "logger.interval": 10**9,
         "trainer.checkpoint_interval": 10**9,
     })
-    results = {"bare loop": [], "FQLTrainer + hooks": []}
+    results = {"bare loop (sample + make_update)": [], "PQLTrainer + hooks": []}
     for _ in range(args.rounds):
-        results["bare loop"].append(bare_loop(cfg, data, args.steps))
-        results["FQLTrainer + hooks"].append(trainer_path(cfg, data, args.steps))
+        results["bare loop (sample + make_update)"].append(bare_loop(cfg, data, args.steps))
+        results["PQLTrainer + hooks"].append(trainer_path(cfg, data, args.steps))
     bare, ours = (statistics.median(v) for v in results.values())
     print(f"networks {args.hidden_sizes}, compile {args.compile}, batch 256, obs {args.obs}, action {args.act}, "
           f"{args.steps} steps x {args.rounds} alternating rounds, {torch.get_num_threads()} threads")

@@ -224,10 +224,11 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["default", "reduce-overhead"])  # CUDA graphs are skipped on CPU
-def test_compiled_training_runs(tmp_path, mode):
+@pytest.mark.parametrize("mode,scope", [("default", "loss"), ("reduce-overhead", "update")])  # CUDA graphs are skipped on CPU
+def test_compiled_training_runs(tmp_path, mode, scope):
     messages = []
-    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode), synthetic_dataset(), log=messages.append)
+    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode, compile_scope=scope), synthetic_dataset(),
+                    log=messages.append)
     assert not any("torch.compile failed" in m for m in messages), messages  # compiled, not the eager fallback
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
     assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
@@ -284,3 +285,18 @@ def test_jacobian_warmup_ramps_lambda_from_zero_and_resumes_on_schedule(tmp_path
     assert [r["loss_pde"] for r in resumed[10:]] == [r["loss_pde"] for r in history[10:]]
     constant = train(config(tmp_path / "paper", steps=2), data)["train"]
     assert constant[0]["loss_pde"] == pytest.approx(0.015 / 3 * constant[0]["jacobian_norm_sq"], rel=1e-5)
+
+
+def test_the_trainer_takes_one_polyak_step_per_update(tmp_path):
+    # make_update steps the target critics itself; torchrl's SACTrainer would step them again after
+    # every update (PQLTrainer gives it a stand-in): after one update the targets are exactly
+    # (1 - tau) of their start plus tau of the updated critics, not a second lerp of that.
+    cfg = config(tmp_path, steps=1, tau=0.25)
+    trainer = make_trainer(cfg, synthetic_dataset())
+    loss = trainer.loss_module
+    start = loss.target_qvalue_network_params.clone()
+    trainer.train()
+    expected = start.apply(lambda t, p: t.lerp(p, 0.25), loss.qvalue_network_params.data)
+    assert (loss.target_qvalue_network_params.data == expected).all()
+    twice = expected.apply(lambda t, p: t.lerp(p, 0.25), loss.qvalue_network_params.data)
+    assert not (loss.target_qvalue_network_params.data == twice).all()

@@ -119,10 +119,12 @@ def test_warm_up_leaves_no_trace():
     assert all(torch.equal(v, snapshot(fresh_loss)[k]) for k, v in snapshot(loss).items())
 
 
-def test_cudagraphs_need_cuda_and_a_capturable_optimizer():
+def test_cudagraphs_need_cuda_and_a_capturable_optimizer_and_scopes_are_named():
     loss, optimizer, target = build()
     with pytest.raises(ValueError, match="cudagraphs=True needs the loss on a CUDA device"):
         make_update(loss, optimizer, target, cudagraphs=True)
+    with pytest.raises(ValueError, match="scope must be one of .* got 'all'"):
+        make_update(loss, optimizer, target, scope="all")
 
 
 def test_works_for_torchrls_fqlloss():

@@ -31,6 +31,7 @@ from torchrl_pql.jacobian import ESTIMATORS, PROBES, TARGETS, TIMES
 from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import ACTIVATIONS, PAPER_HIDDEN_SIZES
 from torchrl_pql.time_sampler import WEIGHTINGS
+from torchrl_pql.update import SCOPES
 
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 LOGGERS = ("csv", "wandb", "tensorboard", "none")
@@ -158,7 +159,9 @@ class TrainerConfig:
     keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)")
     run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go")
     threads: Optional[int] = arg(None, "torch CPU threads")
-    compile: bool = arg(False, "torch.compile the whole update: loss, backward, optimizer and target step (eager if inductor fails)")
+    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)")
+    compile_scope: str = arg("update", "what is compiled: the whole update function (TorchRL's recipes) or the loss forward alone",
+                             choices=SCOPES)
     compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES)
     cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)")
     flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)")

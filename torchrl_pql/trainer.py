@@ -181,7 +181,7 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
         make_torchrl_env(dataset)[0].close()  # fail now, not after the offline phase, if there is no environment
     target_updater = SoftUpdate(loss, tau=cfg.trainer.tau)
     update = make_update(loss, optimizer, target_updater, compile=cfg.trainer.compile, mode=cfg.trainer.compile_mode,
-                         cudagraphs=cfg.trainer.cudagraphs)
+                         cudagraphs=cfg.trainer.cudagraphs, scope=cfg.trainer.compile_scope)
     trainer = PQLTrainer(
         update=update,
         check_every=cfg.logger.interval,

@@ -1,5 +1,5 @@
 """One update per step, TorchRL's way: loss, backward, optimizer step and target update in one
-function, compiled whole, captured in a CUDA graph on a GPU, with no host synchronisation.
+function, compiled, captured in a CUDA graph on a GPU, with no host synchronisation.
 
 torchrl's own recipes (``sota-implementations/iql/iql_offline.py``, SAC, TD3) write the update
 this way; :func:`make_update` is that function for any torchrl loss, plus the guarantee that no
@@ -34,8 +34,10 @@ class Update:
     """
 
     def __init__(self, loss, optimizer, target_updater, *, compile: bool, mode: str, cudagraphs: bool,
-                 warmup: int) -> None:
+                 warmup: int, scope: str) -> None:
         self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
+        self.scope = scope
+        self._forward = torch.compile(loss, mode=mode) if compile and scope == "loss" else loss
         self.keys = [key for key in loss.out_keys if key.startswith("loss")]
         params = [p for group in optimizer.param_groups for p in group["params"]]
         device = params[0].device
@@ -51,7 +53,7 @@ class Update:
         self.compiled, self.cudagraphs, self.warmup = compile, cudagraphs, warmup
         self._eager = self._update
         function = self._update
-        if compile:
+        if compile and scope == "update":
             function = torch.compile(function, mode=mode)
         if cudagraphs:
             from tensordict.nn import CudaGraphModule
@@ -66,7 +68,7 @@ class Update:
 
     def _update(self, batch: TensorDictBase) -> TensorDictBase:
         self.optimizer.zero_grad(set_to_none=True)
-        losses = self.loss(batch)
+        losses = self._forward(batch)
         terms = [losses.get(key) for key in self.keys]
         total = sum(term.sum() for term in terms)
         total.backward()
@@ -127,7 +129,8 @@ class Update:
             except torch._dynamo.exc.BackendCompilerFailed as err:
                 cause = getattr(err, "inner_exception", None) or err
                 reason = f"{type(cause).__name__}: {(str(cause).splitlines() or [''])[0][:200]}"
-                self._function, self.compiled, self.cudagraphs = self._eager, False, False
+                self._function, self._forward = self._eager, self.loss
+                self.compiled, self.cudagraphs = False, False
             finally:
                 with torch.no_grad():
                     for key, value in self.loss.state_dict(keep_vars=True).items():
@@ -143,8 +146,11 @@ class Update:
         return reason
 
 
+SCOPES = ("loss", "update")
+
+
 def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compile: bool = True,
-                mode: str = "default", cudagraphs: bool = False, warmup: int = 50) -> Update:
+                mode: str = "default", cudagraphs: bool = False, warmup: int = 50, scope: str = "update") -> Update:
     """One training update as one function: ``update(batch)`` does ``zero_grad``, the loss, the
     backward of the sum of its ``loss_*`` terms, the optimizer step and ``target_updater.step()``,
     and returns the detached loss outputs plus ``grad_norm``.
@@ -157,8 +163,14 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
         target_updater: torchrl's ``SoftUpdate`` (or any object with ``step()``).
 
     Keyword Args:
-        compile (bool): ``torch.compile`` the whole update. Defaults to True.
+        compile (bool): ``torch.compile`` it. Defaults to True.
         mode (str): the compile mode. Defaults to ``"default"``.
+        scope (str): what is compiled. ``"update"``: the whole function (TorchRL's recipes;
+            dynamo splits it at the backward and around the optimizer, and the finite checks fuse
+            into the post-backward graph); ``"loss"``: the loss forward alone (AOT compiles its
+            backward), the rest eager. On the 2-core CPU the two measured level
+            (``benchmarks/speed.py --grid scope``); on a GPU ``cudagraphs=True`` captures the whole
+            function either way. Defaults to ``"update"``.
         cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the
             optimizer with ``capturable=True``). Defaults to False.
         warmup (int): eager calls before a CUDA graph is captured. Defaults to 50.
@@ -166,13 +178,16 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
     No update reads a tensor on the host; call :meth:`Update.check` at a boundary (a log row,
     a checkpoint) to raise on the first non-finite step, named.
     """
+    if scope not in SCOPES:
+        raise ValueError(f"make_update: scope must be one of {SCOPES}, got {scope!r}")
     if cudagraphs:
         device = next(iter(loss.parameters())).device
         if device.type != "cuda":
             raise ValueError(f"make_update: cudagraphs=True needs the loss on a CUDA device, it is on {device}")
         if not all(group.get("capturable") for group in optimizer.param_groups):
             raise ValueError("make_update: cudagraphs=True needs an optimizer built with capturable=True")
-    return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, warmup=warmup)
+    return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, warmup=warmup,
+                  scope=scope)
 
 
 __all__ = ["Update", "make_update"]
