@@ -300,3 +300,27 @@ def test_the_trainer_takes_one_polyak_step_per_update(tmp_path):
     assert (loss.target_qvalue_network_params.data == expected).all()
     twice = expected.apply(lambda t, p: t.lerp(p, 0.25), loss.qvalue_network_params.data)
     assert not (loss.target_qvalue_network_params.data == twice).all()
+
+
+def test_a_fault_between_log_rows_is_named_at_the_next_row_and_never_saved(tmp_path, monkeypatch):
+    # Rows every 5 steps, checkpoints every 10: an infinite gradient norm at step 13 is read at
+    # step 15's row, which names step 13; no row from step 13 on is kept and no checkpoint after 10.
+    import torchrl_pql.trainer as train_module
+
+    run = config(tmp_path, steps=10, log_interval=5)
+    train(run, synthetic_dataset())
+    before = load_latest_checkpoint(tmp_path)["loss"]
+    real = torch.nn.utils.get_total_norm
+    calls = {"n": 0}
+
+    def norm_that_breaks(grads):
+        calls["n"] += 1
+        return torch.tensor(float("inf")) if calls["n"] == 3 else real(grads)
+
+    monkeypatch.setattr(train_module.torch.nn.utils, "get_total_norm", norm_that_breaks)
+    with pytest.raises(NonFiniteError, match=r"step 13: 'gradient norm' is \[inf\].*after step 12"):
+        train(config(tmp_path, steps=20, log_interval=5), synthetic_dataset(), resume=True)
+    assert calls["n"] == 5  # steps 11-15 ran; the row of step 15 read the record
+    after = load_latest_checkpoint(tmp_path)
+    assert after["step"] == 10 and all(torch.equal(before[k], after["loss"][k]) for k in before)
+    assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-000000000010"]

@@ -83,9 +83,11 @@ def test_a_non_finite_step_changes_nothing_and_is_named_at_the_boundary(fused):
     assert all(torch.equal(params[k], after[k]) for k in online)  # the skipped step moved no weight
     state = optimizer.state[next(iter(loss.parameters()))]
     assert all(torch.equal(moments[k], state[k]) for k in moments)  # nor Adam's moments or step count
-    update(good)  # training goes on until the boundary reads the record
-    assert all(torch.isfinite(v).all() for v in snapshot(loss).values() if v.is_floating_point())
-    with pytest.raises(NonFiniteError, match=r"step 13: loss 'loss_qvalue' is \[inf\] \(not finite\)"):
+    update(good)  # the run goes on until the boundary reads the record, taking no optimizer step
+    latest = snapshot(loss)
+    assert all(torch.equal(params[k], latest[k]) for k in online)
+    assert all(torch.isfinite(v).all() for v in latest.values() if v.is_floating_point())
+    with pytest.raises(NonFiniteError, match=r"step 13: loss 'loss_qvalue' is \[inf\] \(not finite\); the weights are those after step 12"):
         update.check()
 
 
@@ -104,9 +106,12 @@ def test_warm_up_leaves_no_trace():
     loss, optimizer, target = build()
     update = make_update(loss, optimizer, target, compile=False)
     params = snapshot(loss)
+    update.start_at(7)
     torch.manual_seed(3)
     rng = torch.get_rng_state()
     assert update.warm_up(batch, calls=3) is None
+    assert int(update.step) == 7 and int(update.first_bad_step) == 0
+    update.start_at(0)
     assert torch.equal(torch.get_rng_state(), rng)
     assert all(torch.equal(params[k], v) for k, v in snapshot(loss).items())
     first = update(batch)

@@ -129,7 +129,7 @@ def make_replay_buffer(dataset: OfflineDataset, *, online_capacity: int, balance
     transitions. The offline rows keep the keys an environment step also has (``episode``
     dropped), so offline and online rows concatenate into one batch."""
     data = dataset.data.exclude("episode").to(device)  # the dataset's own tensors where it already is on the device
-    offline = ReplayBuffer(storage=TensorStorage(data), sampler=RandomSampler())
+    offline = ReplayBuffer(storage=TensorStorage(data, device=device), sampler=RandomSampler())
     online = LazyTensorStorage(max(online_capacity, 1), device=device)
     if balanced:
         return OfflineOnlineReplayBuffer(offline, online_storage=online, offline_fraction=0.5)

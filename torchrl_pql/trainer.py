@@ -238,8 +238,9 @@ def _checkpoint_metadata(trainer, evaluation) -> dict:
 def _warm_up_compiled(trainer: PQLTrainer, update: Update, log) -> None:
     """Compiles the update on one batch before training, leaving no trace (:meth:`Update.warm_up`);
     if inductor cannot build (e.g. no C++ compiler), training goes on eagerly."""
-    with torch.random.fork_rng(devices=[]):
-        batch = trainer.replay_buffer.sample(trainer.batch_size).to(trainer.device or "cpu")
+    device = torch.device(trainer.device or "cpu")
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # the sampler draws on the device
+        batch = trainer.replay_buffer.sample(trainer.batch_size).to(device)
     reason = update.warm_up(batch)
     update.start_at(trainer.completed_steps)
     if reason is not None:

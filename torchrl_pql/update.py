@@ -75,7 +75,8 @@ class Update:
         grads = [p.grad for group in self.optimizer.param_groups for p in group["params"] if p.grad is not None]
         norm = torch.nn.utils.get_total_norm(grads)
         finite = torch.stack([*(torch.isfinite(term).all() for term in terms), torch.isfinite(norm)])
-        bad = ~finite.all()
+        new_bad = ~finite.all()
+        bad = new_bad | (self.first_bad_step != 0)  # latched: from the first bad step on, no step is taken
         if self.fused:
             self.optimizer.found_inf.copy_(bad.float())
             self.optimizer.step()
@@ -84,7 +85,7 @@ class Update:
                 self.optimizer.step()
         self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
         self.step.add_(1)
-        first = bad & (self.first_bad_step == 0)
+        first = new_bad & (self.first_bad_step == 0)
         self.first_bad_step.copy_(torch.where(first, self.step, self.first_bad_step))
         self.first_bad_term.copy_(torch.where(first, torch.argmin(finite.int()), self.first_bad_term))
         values = torch.stack([*(term.detach().float().mean() for term in terms), norm.detach().float()])
@@ -106,7 +107,7 @@ class Update:
         value = float(self.first_bad_values[index])
         name = f"loss {self.keys[index]!r}" if index < len(self.keys) else repr(GRAD_NORM)
         raise NonFiniteError(f"step {step}: {name} is [{value}] (not finite); "
-                             "no parameter was changed by it or by any step after it")
+                             f"the weights are those after step {step - 1} (no optimizer step was taken from it on)")
 
     def warm_up(self, batch: TensorDictBase, calls: int | None = None) -> str | None:
         """Compiles (and, with CUDA graphs, captures) the update on ``batch`` before training, and
@@ -117,8 +118,10 @@ class Update:
         cannot build (no C++ compiler, say), the update falls back to eager and the reason is
         returned; otherwise None.
         """
-        calls = calls or (self.warmup + 2 if self.cudagraphs else 1)
+        # two calls when compiling: the first goes through the optimizer's state-making branch
+        calls = calls or (self.warmup + 2 if self.cudagraphs else 2 if self.compiled else 1)
         params = {key: value.clone() for key, value in self.loss.state_dict(keep_vars=True).items()}
+        guard = [t.clone() for t in (self.step, self.first_bad_step, self.first_bad_term, self.first_bad_values)]
         before = {id(p): {k: v.clone() for k, v in state.items()} for p, state in self.optimizer.state.items()}
         devices = [self.step.device] if self.step.device.type == "cuda" else []
         reason = None
@@ -141,8 +144,8 @@ class Update:
                             if torch.is_tensor(value):  # a state made by the warm-up is a fresh one: zeros
                                 value.copy_(saved[key]) if key in saved else value.zero_()
                     self.optimizer.zero_grad(set_to_none=not self.cudagraphs)
-                    self.first_bad_step.zero_()
-                    self.step.zero_()
+                    for tensor, saved in zip((self.step, self.first_bad_step, self.first_bad_term, self.first_bad_values), guard):
+                        tensor.copy_(saved)
         return reason
 
 
@@ -184,8 +187,9 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
         device = next(iter(loss.parameters())).device
         if device.type != "cuda":
             raise ValueError(f"make_update: cudagraphs=True needs the loss on a CUDA device, it is on {device}")
-        if not all(group.get("capturable") for group in optimizer.param_groups):
-            raise ValueError("make_update: cudagraphs=True needs an optimizer built with capturable=True")
+        if not all(group.get("capturable") and group.get("fused") for group in optimizer.param_groups):
+            raise ValueError("make_update: cudagraphs=True needs a fused optimizer built with capturable=True "
+                             "(a non-fused one reads its finite check on the host, which a CUDA graph cannot capture)")
     return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, warmup=warmup,
                   scope=scope)
 
