@@ -188,19 +188,22 @@ def test_loggers_write_offline(tmp_path, kind, monkeypatch):
         assert any(p.name.startswith("events.out.tfevents") for p in files)
 
 
-def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
-    import torchrl_pql.trainer as train_module
-
-    train(config(tmp_path, steps=10), synthetic_dataset())
-    before = load_latest_checkpoint(tmp_path)["loss"]
-    real = torch.nn.utils.get_total_norm
-    calls = {"n": 0}
+def break_the_third_gradient_norm(monkeypatch) -> dict:
+    """From now on the third gradient norm taken is infinite; returns the call count."""
+    real, calls = torch.nn.utils.get_total_norm, {"n": 0}
 
     def norm_that_breaks(grads):
         calls["n"] += 1
         return torch.tensor(float("inf")) if calls["n"] == 3 else real(grads)
 
-    monkeypatch.setattr(train_module.torch.nn.utils, "get_total_norm", norm_that_breaks)
+    monkeypatch.setattr(torch.nn.utils, "get_total_norm", norm_that_breaks)
+    return calls
+
+
+def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
+    train(config(tmp_path, steps=10), synthetic_dataset())
+    before = load_latest_checkpoint(tmp_path)["loss"]
+    calls = break_the_third_gradient_norm(monkeypatch)
     with pytest.raises(NonFiniteError, match=r"step 13: 'gradient norm' is \[inf\]"):
         train(config(tmp_path, steps=20), synthetic_dataset(), resume=True)
     after = load_latest_checkpoint(tmp_path)
@@ -305,19 +308,10 @@ def test_the_trainer_takes_one_polyak_step_per_update(tmp_path):
 def test_a_fault_between_log_rows_is_named_at_the_next_row_and_never_saved(tmp_path, monkeypatch):
     # Rows every 5 steps, checkpoints every 10: an infinite gradient norm at step 13 is read at
     # step 15's row, which names step 13; no row from step 13 on is kept and no checkpoint after 10.
-    import torchrl_pql.trainer as train_module
-
     run = config(tmp_path, steps=10, log_interval=5)
     train(run, synthetic_dataset())
     before = load_latest_checkpoint(tmp_path)["loss"]
-    real = torch.nn.utils.get_total_norm
-    calls = {"n": 0}
-
-    def norm_that_breaks(grads):
-        calls["n"] += 1
-        return torch.tensor(float("inf")) if calls["n"] == 3 else real(grads)
-
-    monkeypatch.setattr(train_module.torch.nn.utils, "get_total_norm", norm_that_breaks)
+    calls = break_the_third_gradient_norm(monkeypatch)
     with pytest.raises(NonFiniteError, match=r"step 13: 'gradient norm' is \[inf\].*after step 12"):
         train(config(tmp_path, steps=20, log_interval=5), synthetic_dataset(), resume=True)
     assert calls["n"] == 5  # steps 11-15 ran; the row of step 15 read the record
