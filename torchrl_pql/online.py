@@ -111,7 +111,6 @@ class Gather:
     def __init__(self, data: TensorDict) -> None:
         self.data = data
         self.device = data.device
-        self.batch_dims = data.batch_dims
 
     def __call__(self, index: torch.Tensor) -> TensorDict:
         size = torch.Size([index.shape[0]])

@@ -241,8 +241,7 @@ def _warm_up_compiled(trainer: PQLTrainer, update: Update, log) -> None:
     device = torch.device(trainer.device or "cpu")
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # the sampler draws on the device
         batch = trainer.replay_buffer.sample(trainer.batch_size).to(device)
-    reason = update.warm_up(batch)
-    update.start_at(trainer.completed_steps)
+    reason = update.warm_up(batch)  # restores the step count UpdateStepper.setup set
     if reason is not None:
         log(f"warning: torch.compile failed ({reason}); training eagerly "
             "(trainer.compile=false, or --no-compile, skips compiling)")

@@ -36,7 +36,6 @@ class Update:
     def __init__(self, loss, optimizer, target_updater, *, compile: bool, mode: str, cudagraphs: bool,
                  warmup: int, scope: str) -> None:
         self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
-        self.scope = scope
         self._forward = torch.compile(loss, mode=mode) if compile and scope == "loss" else loss
         self.keys = [key for key in loss.out_keys if key.startswith("loss")]
         params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -114,7 +113,7 @@ class Update:
         leaves no trace: the parameters, the optimizer's state, the guard and torch's RNG are as
         before, in place (a captured graph keeps pointing at the same tensors).
 
-        ``calls`` defaults to one, or the CUDA graph's warm-up plus its capture. If inductor
+        ``calls`` defaults to one eager, two compiled, or the CUDA graph's warm-up plus its capture. If inductor
         cannot build (no C++ compiler, say), the update falls back to eager and the reason is
         returned; otherwise None.
         """
