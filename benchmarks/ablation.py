@@ -9,6 +9,8 @@ PQL-Beta and FQL runs. Every option is a named config key; none changes a defaul
     python benchmarks/scores.py --profile study --seeds 0 1 --variants $R.weight=0.001 $R.weight=0.003 \\
         $R.weight=0.075 $R.warmup_steps=20000 $R.time=shared $R.num_probes=4 $R.probe=rademacher
     python benchmarks/scores.py --profile study --seeds 0 --variants $R.weight=0 uniform_time+loss.jacobian_regularizer.weight=0
+    python benchmarks/scores.py --profile study --seeds 0 1 --variants $R.target=endpoint+$R.weight=0.1 \
+        $R.target=endpoint+$R.weight=1 $R.target=endpoint+$R.weight=10 $R.time_power=2 $R.time_power=2+$R.weight=0.1
     python benchmarks/ablation.py          # the table and plot from the finished runs
 
 Besides the final success (the study's per-run results), each run's mechanism is read from its
@@ -47,6 +49,11 @@ OPTIONS = [
     (f"{R}.time=shared", "penalty at the flow term's Beta t (shared)"),
     (f"{R}.num_probes=4", "4 Hutchinson probes"),
     (f"{R}.probe=rademacher", "Rademacher probes"),
+    (f"{R}.target=endpoint+{R}.weight=0.1", "endpoint penalty ||I + (1 - t) J||², λ 0.1"),
+    (f"{R}.target=endpoint+{R}.weight=1", "endpoint penalty, λ 1"),
+    (f"{R}.target=endpoint+{R}.weight=10", "endpoint penalty, λ 10"),
+    (f"{R}.time_power=2", "velocity penalty weighted by (1 - t)², λ 0.015"),
+    (f"{R}.time_power=2+{R}.weight=0.1", "velocity penalty weighted by (1 - t)², λ 0.1"),
     ("uniform_time", "uniform flow time (PQL-Beta)"),
     ("fql", "FQL"),
     ("uniform_time+loss.jacobian_regularizer.weight=0", "uniform time, λ 0, penalty logged (FQL's losses)"),

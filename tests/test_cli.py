@@ -3,6 +3,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -221,3 +222,122 @@ def test_diagnose_a_trained_run(data_dir, tmp_path, capsys):
     result = json.loads((tmp_path / "flow.json").read_text())[0]
     assert len(result["jacobian_norm_sq"]) == 20 and result["batch"] == 64
     assert (tmp_path / "flow.png").stat().st_size > 1000
+
+
+def _snapshot(run):
+    """config.json and every checkpoint file, byte for byte."""
+    return {p.relative_to(run).as_posix(): p.read_bytes() for p in sorted(run.rglob("*"))
+            if p.is_file() and (p.name == "config.json" or "checkpoints" in p.parts)}
+
+
+@pytest.mark.parametrize("change, key, old, new", [
+    (["--hidden-sizes", "8", "8"], "networks.hidden_sizes", "[16, 16]", "[8, 8]"),
+    (["loss.jacobian_regularizer.weight=0.02"], "loss.jacobian_regularizer.weight", "0.015", "0.02"),
+], ids=["network size", "penalty weight"])
+def test_a_resume_with_other_settings_is_refused_and_leaves_the_run_as_it_was(data_dir, tmp_path, capsys, change, key, old, new):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    args = ["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--eval-episodes", "0",
+            "--checkpoint-interval", "2"]
+    assert main([*args, "--steps", "4"]) == 0
+    before = _snapshot(run)
+    capsys.readouterr()
+    assert main([*args, "--steps", "8", "--resume", *change]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
+    assert len(errors) == 1 and f"{key}: {old} there, {new} here" in errors[0], errors
+    assert _snapshot(run) == before
+    assert main([*args, "--steps", "6", "--resume"]) == 0  # a free setting (the budget) may change
+    assert "resume: trainer.steps: 4 -> 6" in capsys.readouterr().out
+
+
+def test_a_second_train_in_a_busy_run_directory_exits_2_naming_the_other_process(data_dir, tmp_path):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    command = [sys.executable, "-m", "torchrl_pql.cli", "train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run),
+               *TINY, "--eval-episodes", "0", "--checkpoint-interval", "1000000", "--log-interval", "1"]
+    first = subprocess.Popen([*command, "--steps", "10000000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        lock, deadline = run / ".lock", time.monotonic() + 120
+        while time.monotonic() < deadline and first.poll() is None:  # until the first holds the directory
+            if lock.exists() and lock.read_text().startswith(f"pid {first.pid} "):
+                break
+            time.sleep(0.1)
+        assert first.poll() is None
+        second = subprocess.run([*command, "--steps", "4", "--resume"], capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2, second.stderr[-2000:]
+        errors = [line for line in second.stderr.splitlines() if line.startswith("torchrl-pql:")]
+        assert len(errors) == 1 and f"is in use by pid {first.pid}" in errors[0], second.stderr[-2000:]
+    finally:
+        first.kill()  # SIGKILL: no clean-up, as in a crash
+        first.wait(timeout=60)
+    assert main([*command[3:], "--steps", "2", "--resume"]) == 0  # the kernel released the crashed holder's lock
+
+
+def _mount_tmpfs(path, size: str) -> bool:
+    import uuid
+
+    path.mkdir()
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", f"pql-{uuid.uuid4().hex[:8]}", str(path)],
+                            capture_output=True, text=True)
+    if result.returncode:
+        print(f"no tmpfs mount here ({result.stderr.strip() or result.returncode}); test_checkpoints.py's patched "
+              "free space and injected ENOSPC cover the code")
+    return result.returncode == 0
+
+
+def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tmp_path):
+    """The run directory on a 2 MiB filesystem (a tmpfs, where the test may mount one)."""
+    from torchrl_pql.checkpoints import verify
+    from test_trainer import checkpoint_files
+
+    mount = tmp_path / "small"
+    if not _mount_tmpfs(mount, "2m"):
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+        run = mount / "run"
+        result = subprocess.run(
+            [sys.executable, "-m", "torchrl_pql.cli", "train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run),
+             *TINY, "--hidden-sizes", "64", "64", "--steps", "400", "--checkpoint-interval", "1", "--keep-last", "1000",
+             "--eval-episodes", "0", "--log-interval", "100"],
+            capture_output=True, text=True, timeout=600)
+        errors = [line for line in result.stderr.splitlines() if line.startswith("torchrl-pql:")]
+        assert result.returncode == 2, result.stderr[-2000:]
+        assert len(errors) == 1 and "checkpoint" in errors[0] and str(run / "checkpoints") in errors[0], result.stderr[-2000:]
+        assert "no room for the step-" in errors[0] or "could not be written" in errors[0], errors
+        kept = checkpoint_files(run)
+        assert kept and not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
+        verify(kept[0])  # the last good checkpoint is whole
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def test_resume_picks_the_newest_matching_run_that_has_a_checkpoint(tmp_path):
+    from torchrl_pql.cli import _resolve_run_dir
+    from torchrl_pql.config import PQLConfig
+
+    cfg = PQLConfig()
+    older = tmp_path / "runs" / "cube-pql-seed0-20261201-100000"
+    (older / "checkpoints" / "checkpoint-000000000010").mkdir(parents=True)
+    (tmp_path / "runs" / "cube-pql-seed0-20261202-100000").mkdir()  # a run that failed before its first checkpoint
+    assert _resolve_run_dir(cfg, "ogbench:cube", tmp_path, resume=True) == str(older)
+
+
+def test_a_bad_value_fails_before_the_data_naming_its_key_and_leaves_no_run_directory(data_dir, tmp_path, capsys):
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    assert main(["train", str(npz), "--data-dir", str(tmp_path), *TINY, "--beta-alpha", "-1"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip().splitlines()[-1] == "torchrl-pql: error: config: loss.time_sampler.alpha must be a finite number > 0, got -1.0"
+    assert "transitions" not in captured.out and not (tmp_path / "runs").exists()
+
+
+def test_a_run_trained_from_a_relative_path_evaluates_from_anywhere(data_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(data_dir)
+    run = tmp_path / "run"
+    assert main(["train", "ogbench/cube-single-play-2ep-v0.npz", "--data-dir", ".", "--run-dir", str(run), *TINY,
+                 "--steps", "2", "--eval-episodes", "0"]) == 0
+    assert json.loads((run / "config.json").read_text())["data"]["dataset"] == str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz")
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "1"]) == 0
+    assert json.loads(capsys.readouterr().out)["step"] == 2

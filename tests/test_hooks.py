@@ -4,7 +4,8 @@ from torchrl.checkpoint import Checkpoint
 
 from helpers import synthetic_dataset
 from test_trainer import checkpoint_files, config
-from torchrl_pql.hooks import BestCheckpointRotation, StepEvaluatorHook
+from torchrl_pql.checkpoints import BestCheckpointRotation
+from torchrl_pql.hooks import StepEvaluatorHook
 from torchrl_pql.trainer import CHECKPOINTS, build_loss, make_trainer, train
 
 

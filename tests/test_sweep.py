@@ -6,7 +6,8 @@ import pytest
 
 from torchrl_pql import study
 from torchrl_pql.cli import main
-from torchrl_pql.sweep import Run, Sweep, SweepJob, make_runs, parse_grid, submit
+from torchrl_pql.checkpoints import ResumeMismatch
+from torchrl_pql.sweep import Run, Sweep, SweepJob, make_runs, parse_grid, submit, train_run
 
 TINY = ("networks.hidden_sizes=[16]", "data.batch_size=32", "logger.interval=2", "trainer.threads=1")
 
@@ -66,6 +67,27 @@ def test_debug_sweep_trains_evaluates_and_reads_finished_runs(cube, tmp_path):
     config = json.loads((sweep.run_dir(runs[0]) / "config.json").read_text())
     assert config["optim"]["lr"] == 1e-3 and config["loss"]["alpha"] == 300.0  # the grid value over the cube preset
     assert submit(runs, sweep, cluster="debug") == []  # finished runs are read, not rerun
+
+
+@pytest.mark.slow
+def test_a_result_of_other_settings_is_not_reused(cube, tmp_path, capsys):
+    """The same sweep directory with a longer budget: the stored 4-step result is not the 6-step run's;
+    the run resumes to 6 steps and its result is replaced. A setting a resume may not change is refused."""
+    base = (*TINY, "eval.interval=2", "eval.episodes=1")
+    runs = make_runs([cube], ["pql"], [0])
+    short = Sweep(tmp_path / "sweep", base=(*base, "trainer.steps=4"))
+    submit(runs, short, cluster="debug")[0].result()
+    assert [r["step"] for r in short.result(runs[0])["eval"]] == [2, 4]
+
+    longer = Sweep(tmp_path / "sweep", base=(*base, "trainer.steps=6"))
+    assert longer.result(runs[0]) is None and longer.stale(runs[0])
+    assert Sweep(tmp_path / "sweep", base=(*base, "trainer.steps=4", "trainer.threads=2")).result(runs[0]) is not None
+    submit(runs, longer, cluster="debug")[0].result()
+    assert [r["step"] for r in longer.result(runs[0])["eval"]] == [2, 4, 6] and short.result(runs[0]) is None
+
+    other = Sweep(tmp_path / "sweep", base=(*base, "trainer.steps=6", "optim.lr=1e-3"))
+    with pytest.raises(ResumeMismatch, match=r"optim.lr: 0.0003 there, 0.001 here"):
+        train_run(runs[0], other)  # what the job runs (the debug executor would open pdb on the error)
 
 
 @pytest.mark.slow

@@ -35,6 +35,28 @@ class CLIError(Exception):
     pass
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse without abbreviations (``--step`` is not ``--steps``), whose errors are two lines:
+    the error, with the closest option for an unknown one, and where the options are listed
+    (argparse prints the whole usage first, 45 lines for ``train``)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}{self.suggestion(message)}\n{self.prog} --help lists the options\n")
+
+    def suggestion(self, message: str) -> str:
+        import difflib
+
+        unknown = [t for t in message.split(": ", 1)[-1].split() if t.startswith("--")] if "unrecognized" in message else []
+        options = [o for action in self._actions for o in action.option_strings]
+        close = [m for token in unknown for m in difflib.get_close_matches(token.split("=")[0], options, n=1, cutoff=0.75)]
+        return f" (did you mean {', '.join(close)}?)" if close else ""
+
+
 def _flag_type(f):
     kind = str(f.type)
     for name, cls in (("int", int), ("float", float), ("str", str)):
@@ -53,7 +75,11 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
         flags += ["--" + alias for alias in f.metadata["aliases"]]
         assert not seen & set(flags), f"duplicate flag for {path}: {flags}"
         seen.update(flags)
-        kwargs = {"default": argparse.SUPPRESS, "dest": path, "help": f"{f.metadata['help']} [{path}]"}
+        default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
+        shown = " ".join(map(str, default)) if isinstance(default, list) else default
+        # unset flags stay absent (SUPPRESS) so that presets fill them; the help shows the config's default
+        kwargs = {"default": argparse.SUPPRESS, "dest": path,
+                  "help": f"{f.metadata['help']} [{path}; default {shown}]".replace("%", "%%")}
         if isinstance(f.default, bool):
             parser.add_argument(*flags, action=argparse.BooleanOptionalAction, **kwargs)
         elif f.default_factory is not dataclasses.MISSING:  # a list: hidden_sizes
@@ -63,8 +89,12 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchrl-pql", description="PQL for TorchRL: train, evaluate, generate data.")
+    from torchrl_pql import __version__
+
+    parser = Parser(prog="torchrl-pql", description="PQL for TorchRL: train, evaluate, generate data.")
+    parser.add_argument("--version", action="version", version=f"torchrl-pql {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
+    parser.commands = commands.choices  # name -> subcommand parser, for errors that name a subcommand's options
 
     train = commands.add_parser("train", help="train a variant on an offline dataset")
     train.add_argument("dataset", nargs="?", help="ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path (default: the embedded default); "
@@ -75,25 +105,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="evaluate a run's newest (or best) checkpoint")
     evaluate.add_argument("run_dir")
-    evaluate.add_argument("--episodes", type=int, default=50)
-    evaluate.add_argument("--seed", type=int, default=12345)
+    evaluate.add_argument("--episodes", type=int, default=50, help="evaluation episodes")
+    evaluate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation environment")
     evaluate.add_argument("--best", action="store_true", help="the checkpoint with the best evaluation instead of the newest")
-    evaluate.add_argument("--data-dir")
+    evaluate.add_argument("--data-dir", help="where the run's dataset is (default: the run's own)")
 
     generate = commands.add_parser("generate", help="regenerate an OGBench manipulation play dataset")
     generate.add_argument("env", choices=ENVS)
     generate.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="training episodes (plus 10%% validation)")
-    generate.add_argument("--seed", type=int, default=0)
+    generate.add_argument("--seed", type=int, default=0, help="seed of the data-collecting noise")
     generate.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    generate.add_argument("--data-dir")
-    generate.add_argument("--overwrite", action="store_true")
-    generate.add_argument("--no-progress", action="store_true")
+    generate.add_argument("--data-dir", help="dataset cache (default: $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
+    generate.add_argument("--overwrite", action="store_true", help="regenerate a dataset that exists")
+    generate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     sweep = commands.add_parser("sweep", help="datasets x variants x seeds x a grid, through submitit (SLURM or local)")
     sweep.add_argument("datasets", nargs="+", help="dataset names as for train; then any key=value overrides for every run")
     sweep.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
                        help="variants, each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
-    sweep.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    sweep.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds of every variant")
     sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
                        help="a hyperparameter axis, repeatable (every combination runs)")
     sweep.add_argument("--sweep-dir", help="runs, results and submitit logs (default: <data-dir>/sweeps/sweep)")
@@ -108,19 +138,19 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--array-parallelism", type=int, default=64, help="slurm: array jobs running at once")
     sweep.add_argument("--no-wait", action="store_true", help="submit and return (run the same command later to aggregate)")
     sweep.add_argument("--collect", action="store_true", help="only aggregate the finished runs")
-    sweep.add_argument("--data-dir")
+    sweep.add_argument("--data-dir", help="dataset cache (default: $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
 
     diagnose = commands.add_parser("diagnose", help="the flow's Jacobian norm over t, path straightness, noise sensitivity")
-    diagnose.add_argument("run_dirs", nargs="+")
+    diagnose.add_argument("run_dirs", nargs="+", help="run directories, compared side by side")
     diagnose.add_argument("--out", help="writes <out>.json, .md and .png (default: print only)")
     diagnose.add_argument("--batch", type=int, default=1024, help="dataset transitions measured")
     diagnose.add_argument("--best", action="store_true", help="the best-evaluated checkpoint instead of the newest")
-    diagnose.add_argument("--data-dir")
+    diagnose.add_argument("--data-dir", help="where the runs' datasets are (default: each run's own)")
 
     info = commands.add_parser("info", help="print a dataset's summary")
-    info.add_argument("dataset")
-    info.add_argument("--data-dir")
-    info.add_argument("--task", type=int)
+    info.add_argument("dataset", help="ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path")
+    info.add_argument("--data-dir", help="dataset cache (default: $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
+    info.add_argument("--task", type=int, help="OGBench evaluation task 1-5 (default: the dataset's)")
     return parser
 
 
@@ -140,8 +170,8 @@ def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, 
         return cfg.trainer.run_dir
     prefix = f"{_slug(dataset_name)}-{cfg.loss.variant}-seed{cfg.trainer.seed}"
     runs = data_dir / "runs"
-    if resume:
-        previous = sorted(runs.glob(prefix + "-2*"))
+    if resume:  # the newest of the matching runs that has a checkpoint (a run that failed before one is no run)
+        previous = [p for p in sorted(runs.glob(prefix + "-2*")) if any((p / "checkpoints").glob("checkpoint-*"))]
         if previous:
             return str(previous[-1])
     return str(runs / f"{prefix}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
@@ -211,9 +241,11 @@ def cmd_sweep(args, overrides: list[str]) -> int:
         jobs = submit(runs, sweep, cluster=args.cluster, parallel=args.parallel, partition=args.partition,
                       gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, time_limit_min=args.time_limit,
                       array_parallelism=args.array_parallelism)
-        finished = len(runs) - sum(1 for r in runs if not sweep.result_file(r).exists())
+        finished = sum(1 for r in runs if sweep.result(r) is not None)
+        stale = sum(1 for r in runs if sweep.stale(r))
         print(f"{len(runs)} runs: {finished} finished, {len(runs) - finished} submitted as {len(jobs)} {args.cluster} job(s)"
-              f" (logs in {sweep_dir / 'submitit'})", flush=True)
+              + (f" ({stale} of them had a result of other settings, which they will replace)" if stale else "")
+              + f" (logs in {sweep_dir / 'submitit'})", flush=True)
         if args.no_wait:
             return 0
         for job in jobs:
@@ -258,15 +290,38 @@ def _split_overrides(parser, args, extra: list[str]) -> list[str]:
         args.dataset = positional[0] if positional else None
         rest = [t for t in rest if t not in positional[:1]]
     if rest or (overrides and args.command not in ("train", "sweep")):
-        parser.error(f"unrecognized arguments: {' '.join(rest or overrides)}")
+        parser.commands[args.command].error(f"unrecognized arguments: {' '.join(rest or overrides)}")
     return overrides
 
 
+def quiet_third_party() -> None:
+    """The command's output is its own: these third-party notices say nothing a user can act on.
+
+    - GLFW's "DISPLAY environment variable is missing" (MuJoCo probes a windowing backend; nothing
+      here draws to a window);
+    - gymnasium's "Box low's/high's precision lowered" (OGBench declares float64 bounds; torchrl
+      casts to float32, the dtype the policy acts in);
+    - torchrl's "Nested TransformedEnvs are automatically unwrapped" (its collector wraps the
+      evaluation env to count steps);
+    - torchrl's INFO lines (storage initialisation).
+    """
+    import logging
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
+    warnings.filterwarnings("ignore", message=".*Box (low|high)'s precision lowered by casting to float32")
+    warnings.filterwarnings("ignore", message="Nested TransformedEnvs are automatically unwrapped")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+
 def main(argv: list[str] | None = None) -> int:
+    from torchrl_pql.checkpoints import CheckpointDamaged
+    from torchrl_pql.rundir import RunDirBusy
     from torchrl_pql.trainer import Interrupted, NonFiniteError
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    quiet_third_party()
     overrides = _split_overrides(parser, args, extra)
     if args.command == "train" and getattr(args, "trainer.flush_denormal", True):
         from torchrl_pql.trainer import flush_denormals
@@ -279,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as err:
         print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
         return 130
-    except (CLIError, DatasetError, NonFiniteError, ValueError, OSError) as err:
+    except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, ValueError, OSError) as err:
         print(f"torchrl-pql: error: {err}", file=sys.stderr)
         return 2
 

@@ -39,13 +39,16 @@ OPTIMIZERS = ("adam", "adamw")
 EVAL_MODES = ("sync", "async")
 
 
-def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = ()):
+def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = (), free_on_resume: bool = False):
     """A config field with its help, its allowed values and its command-line flag(s).
 
     ``flag`` is the short ``--flag`` users type (default: the field name); the
     dotted path always works as an override. Mutable defaults are copied.
+    ``free_on_resume``: a ``--resume`` may change it (the budget, evaluation, logging, device and
+    speed settings); any other field must equal the run's (``torchrl_pql.rundir.check_resume``).
     """
-    metadata = {"help": help, "choices": tuple(choices) if choices else None, "flag": flag, "aliases": aliases}
+    metadata = {"help": help, "choices": tuple(choices) if choices else None, "flag": flag, "aliases": aliases,
+                "free_on_resume": free_on_resume}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=metadata)
     return field(default=default, metadata=metadata)
@@ -119,7 +122,7 @@ class DataConfig:
     dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path")
     task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
     batch_size: int = arg(256, "transitions per gradient step")
-    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
+    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)", free_on_resume=True)
     balanced_sampling: bool = arg(False, "online phase: half of each batch offline, half online (FQL's balanced_sampling); "
                                   "off: uniform over offline plus online transitions")
     anneal_steps: int = arg(0, "balanced sampling: the offline half decays linearly to 0 over this many online steps "
@@ -130,41 +133,41 @@ class DataConfig:
 class EvalConfig:
     """Evaluation of the one-step policy through torchrl's ``Evaluator``."""
 
-    interval: int = arg(100_000, "gradient steps between evaluations", flag="eval-interval")
-    episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes")
+    interval: int = arg(100_000, "gradient steps between evaluations", flag="eval-interval", free_on_resume=True)
+    episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes", free_on_resume=True)
     mode: str = arg("sync", "sync pauses training; async evaluates in a thread while training goes on",
-                    choices=EVAL_MODES, flag="eval-mode")
+                    choices=EVAL_MODES, flag="eval-mode", free_on_resume=True)
 
 
 @dataclass
 class LoggerConfig:
     """Scalars (torchrl loggers), the progress bar and ``metrics.json``."""
 
-    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger")
-    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval")
-    progress: bool = arg(True, "show a progress bar")
+    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger", free_on_resume=True)
+    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval", free_on_resume=True)
+    progress: bool = arg(True, "show a progress bar", free_on_resume=True)
 
 
 @dataclass
 class TrainerConfig:
     """The run: torchrl's ``OfflineToOnlineTrainer`` (``FQLTrainer``'s base) with PQL's hooks."""
 
-    steps: int = arg(1_000_000, "gradient steps (offline)")
+    steps: int = arg(1_000_000, "gradient steps (offline)", free_on_resume=True)
     online_steps: int = arg(0, "then online fine-tuning: environment steps through a torchrl collector, "
-                            "one gradient step each (FQL's online_steps; 0: offline only)")
+                            "one gradient step each (FQL's online_steps; 0: offline only)", free_on_resume=True)
     seed: int = arg(0, "seed of torch, NumPy and Python")
-    device: str = arg("cpu", "torch device")
+    device: str = arg("cpu", "torch device", free_on_resume=True)
     tau: float = arg(0.005, "target critic Polyak rate")
-    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints")
-    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)")
-    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go")
-    threads: Optional[int] = arg(None, "torch CPU threads")
-    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)")
+    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints", free_on_resume=True)
+    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)", free_on_resume=True)
+    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go", free_on_resume=True)
+    threads: Optional[int] = arg(None, "torch CPU threads", free_on_resume=True)
+    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)", free_on_resume=True)
     compile_scope: str = arg("update", "what is compiled: the whole update function (TorchRL's recipes) or the loss forward alone",
-                             choices=SCOPES)
-    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES)
-    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)")
-    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)")
+                             choices=SCOPES, free_on_resume=True)
+    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES, free_on_resume=True)
+    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)", free_on_resume=True)
+    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)", free_on_resume=True)
 
 
 @dataclass
@@ -237,6 +240,15 @@ def validate(cfg: PQLConfig) -> None:
         raise ValueError(f"config: loss.gamma and trainer.tau must be in (0, 1], got {cfg.loss.gamma}, {cfg.trainer.tau}")
     if cfg.optim.lr <= 0:
         raise ValueError(f"config: optim.lr must be > 0, got {cfg.optim.lr}")
+    from torchrl_pql.jacobian import JacobianRegularizer
+    from torchrl_pql.time_sampler import BetaTimeSampler
+
+    # the constructors hold the ranges of their own arguments: asked now, before any data is loaded
+    _check_arguments(BetaTimeSampler, "loss.time_sampler", dataclasses.asdict(cfg.loss.time_sampler))
+    _check_arguments(JacobianRegularizer, "loss.jacobian_regularizer", dataclasses.asdict(cfg.loss.jacobian_regularizer))
+    if cfg.loss.num_qvalue_nets < 1 or cfg.networks.num_flow_steps < 1 or min(cfg.networks.hidden_sizes, default=0) < 1:
+        raise ValueError("config: loss.num_qvalue_nets, networks.num_flow_steps and every networks.hidden_sizes entry must be >= 1, "
+                         f"got {cfg.loss.num_qvalue_nets}, {cfg.networks.num_flow_steps}, {cfg.networks.hidden_sizes}")
     import torch
 
     try:
@@ -245,6 +257,17 @@ def validate(cfg: PQLConfig) -> None:
         raise ValueError(f"config: trainer.device {cfg.trainer.device!r} is not a torch device ({err})") from None
     if cfg.trainer.cudagraphs and device.type != "cuda":
         raise ValueError(f"config: trainer.cudagraphs needs a CUDA trainer.device, got {cfg.trainer.device!r}")
+
+
+def _check_arguments(cls, section: str, kwargs: dict) -> None:
+    """Builds ``cls(**kwargs)``; its ValueError ("Cls: name must ...") comes back naming the config key."""
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}  # None: the constructor's (or the variant's) default
+    try:
+        cls(**kwargs)
+    except ValueError as err:
+        text = str(err).split(": ", 1)[-1]
+        name = text.split(" ", 1)[0]
+        raise ValueError(f"config: {section}.{text}" if name in kwargs else f"config: {section}: {text}") from None
 
 
 def get(cfg, path: str):

@@ -120,7 +120,8 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
         num_trajectories=episodes,
         max_steps=max_steps,
         metrics_fn=_success,
-        collector_kwargs={"auto_register_policy_transforms": False},  # the policy needs no env transform
+        # the policy needs no env transform; "padded" is the layout _success reads (torchrl 0.16 changes the default)
+        collector_kwargs={"auto_register_policy_transforms": False, "traj_format": "padded"},
         backend="thread",
         busy_policy="skip",
     )

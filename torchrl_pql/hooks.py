@@ -8,21 +8,16 @@ Each has a test of what torchrl does alone (``tests/test_hooks.py``):
 - :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
   losses) to the logger, the progress bar and ``metrics.json``;
 - :class:`StepEvaluatorHook`: torchrl's ``EvaluatorHook`` counted in gradient
-  steps (torchrl's counts collected frames, which stay 0 while training offline);
-- :class:`BestCheckpointRotation`: ``keep_best`` over the checkpoints that carry
-  an evaluation (torchrl's requires the metric on every checkpoint);
-- :func:`restore_latest`: a corrupt or truncated newest checkpoint is named and
-  the previous one is used (torchrl's rotation picks the newest and fails); a
-  checkpoint that does not fit the configuration (:class:`ResumeMismatch`) stops the run.
+  steps (torchrl's counts collected frames, which stay 0 while training offline).
+
+Checkpoints (verification, rotation, restore) are ``torchrl_pql.checkpoints``.
 """
 from __future__ import annotations
 
 import json
-import pathlib
 import time
 
 import torch
-from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.trainers import EvaluatorHook, OptimizationStepper, TrainerHookBase
 
 from torchrl_pql.evaluate import scores
@@ -34,11 +29,6 @@ class NonFiniteError(RuntimeError):
 
 class Interrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written."""
-
-
-class ResumeMismatch(ValueError):
-    """A checkpoint that cannot be restored into the run's configuration (it is not damaged:
-    :func:`restore_latest` stops on it instead of trying an older one)."""
 
 
 class UpdateStepper(OptimizationStepper):
@@ -220,48 +210,10 @@ class StepEvaluatorHook(EvaluatorHook):
         trainer.register_op("shutdown", self._shutdown)
 
 
-class BestCheckpointRotation(CheckpointRotation):
-    """torchrl's rotation whose ``keep_best`` ignores checkpoints without the metric.
-
-    torchrl's requires the metric in every checkpoint's metadata; a checkpoint
-    written before an evaluation (or between evaluations) has none.
-    """
-
-    def _validate_metric(self, metadata) -> None:
-        if self.keep_best is not None and self.keep_best[0] in metadata:
-            super()._validate_metric(metadata)
-
-
-def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=print) -> pathlib.Path | None:
-    """Restores the newest readable checkpoint of ``rotation`` into ``checkpoint``'s
-    components (the RNG state last); a corrupt or truncated one is named and skipped.
-    Returns the checkpoint used, or None when there is none."""
-    for path in reversed(rotation.checkpoints()):
-        try:
-            saved = set(Checkpoint.manifest(path)["components"])
-            names = {n for n in checkpoint.components if n in saved and n != "rng"}
-            checkpoint.load(path, components=names)
-            if "rng" in saved and "rng" in checkpoint:
-                checkpoint.load(path, components=["rng"])
-            return path
-        except Exception as err:  # a damaged payload raises many types (OSError, RuntimeError, ValueError, ...)
-            cause = err
-            while cause is not None and not isinstance(cause, ResumeMismatch):
-                cause = cause.__cause__  # torchrl's Checkpoint raises a CheckpointError from the component's error
-            if cause is not None:
-                raise cause from None
-            reason = (str(err).splitlines() or [""])[0][:200]
-            log(f"warning: checkpoint {path} is corrupt or truncated ({type(err).__name__}: {reason}); trying the previous one")
-    return None
-
-
 __all__ = [
-    "BestCheckpointRotation",
     "UpdateStepper",
     "Interrupted",
     "NonFiniteError",
-    "ResumeMismatch",
     "StepEvaluatorHook",
     "TrainLog",
-    "restore_latest",
 ]

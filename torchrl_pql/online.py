@@ -28,7 +28,7 @@ from torchrl.envs.transforms import ActionScaling, Compose
 
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_torchrl_env
-from torchrl_pql.hooks import ResumeMismatch
+from torchrl_pql.checkpoints import ResumeMismatch
 
 
 class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):

@@ -92,6 +92,21 @@ def make_runs(datasets: list[str], variants: list[str], seeds: list[int], grid: 
     return runs
 
 
+# Settings that change how fast or where a run goes, not what it learns: a stored result stays the
+# run's when only these differ (the budget, evaluation and every other key do not).
+NEUTRAL = frozenset({
+    "trainer.threads", "trainer.compile", "trainer.compile_mode", "trainer.compile_scope", "trainer.cudagraphs",
+    "trainer.flush_denormal", "trainer.device", "trainer.run_dir", "trainer.keep_last", "trainer.checkpoint_interval",
+    "data.data_dir", "logger.backend", "logger.interval", "logger.progress", "eval.mode",
+})
+
+
+def settings(overrides) -> dict[str, str]:
+    """``key=value`` overrides as a dict without the :data:`NEUTRAL` keys: what a result depends on."""
+    pairs = (o.split("=", 1) for o in overrides)
+    return {key.strip(): value.strip() for key, value in pairs if key.strip() not in NEUTRAL}
+
+
 @dataclasses.dataclass
 class Sweep:
     """Where a sweep's runs and results live, and what every run shares."""
@@ -113,26 +128,41 @@ class Sweep:
         return self.results_dir / run.group / f"{run.name}.json"
 
     def result(self, run: Run) -> dict | None:
+        """The run's stored result, if it was made with this sweep's settings (``base`` and the
+        run's overrides, :data:`NEUTRAL` keys aside); a result of other settings is not the run's."""
         path = self.result_file(run)
-        return json.loads(path.read_text()) if path.exists() else None
+        if not path.exists():
+            return None
+        result = json.loads(path.read_text())
+        return result if self.matches(run, result) else None
+
+    def matches(self, run: Run, result: dict) -> bool:
+        _, overrides = parse_variant(run.spec)
+        return settings([*result.get("base", []), *result.get("overrides", [])]) == settings([*self.base, *overrides])
+
+    def stale(self, run: Run) -> bool:
+        """A result file is there, but of other settings (it will be replaced when the run is trained)."""
+        return self.result_file(run).exists() and self.result(run) is None
 
 
 def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
     writes its compact result; a run whose result exists is not touched."""
+    from torchrl_pql.config import to_dict
     from torchrl_pql.trainer import configure, evaluate_run, train
 
     result_file = sweep.result_file(run)
-    if result_file.exists():
+    if sweep.result(run) is not None:
         return result_file
     start = time.time()
     variant, overrides = parse_variant(run.spec)
     run_dir = sweep.run_dir(run)
     fixed = [f"loss.variant={variant}", f"trainer.seed={run.seed}", f"trainer.run_dir={run_dir}", "logger.progress=false"]
     cfg, dataset = configure(run.dataset, [*sweep.base, *overrides, *fixed], data_dir=sweep.data_dir)
-    if (run_dir / "metrics.json").exists():  # trained; only its result is missing
-        metrics = json.loads((run_dir / "metrics.json").read_text())
-    else:
+    metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else None
+    if metrics is None or settings(_overrides(metrics["config"])) != settings(_overrides(to_dict(cfg))):
+        # not trained, or trained with other settings: a resume continues it (a longer budget) or
+        # refuses it, naming the keys (rundir.check_resume)
         metrics = train(cfg, dataset, resume=True, log=log)
     final = None
     if sweep.final_episodes:
@@ -150,6 +180,17 @@ def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     tmp.replace(result_file)  # a reader never sees half a result
     log(f"{run.group}/{run.name}: done after {summary['wall_s_this_invocation']} s")
     return result_file
+
+
+def _overrides(config: dict, prefix: str = "") -> list[str]:
+    """A saved config (``to_dict``) as ``key=value`` strings, nested keys dotted."""
+    items = []
+    for key, value in config.items():
+        if isinstance(value, dict):
+            items += _overrides(value, f"{prefix}{key}.")
+        else:
+            items.append(f"{prefix}{key}={json.dumps(value)}")
+    return items
 
 
 class SweepJob(submitit.helpers.Checkpointable):
@@ -178,7 +219,7 @@ def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: i
         raise ValueError(f"cluster {cluster!r} is not one of {', '.join(CLUSTERS)}")
     if parallel < 1:
         raise ValueError(f"parallel={parallel} must be at least 1")
-    todo = [run for run in runs if not sweep.result_file(run).exists()]
+    todo = [run for run in runs if sweep.result(run) is None]
     if not todo:
         return []
     executor = submitit.AutoExecutor(folder=sweep.sweep_dir / "submitit" / "%j", cluster=cluster)

@@ -20,21 +20,22 @@ from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import TargetNetUpdater
 from torchrl.trainers.algorithms import OfflineToOnlineTrainer
 
+from torchrl_pql.checkpoints import (
+    BestCheckpointRotation,
+    CheckpointWriteError,
+    VerifiedCheckpoint,
+    ensure_space,
+    restore_latest,
+    verify,
+)
 from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
-from torchrl_pql.hooks import (
-    BestCheckpointRotation,
-    Interrupted,
-    NonFiniteError,
-    StepEvaluatorHook,
-    TrainLog,
-    UpdateStepper,
-    restore_latest,
-)
+from torchrl_pql.hooks import Interrupted, NonFiniteError, StepEvaluatorHook, TrainLog, UpdateStepper
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
+from torchrl_pql.rundir import RunExists, check_resume, hold
 from torchrl_pql.update import Update, make_update
 
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
@@ -103,7 +104,17 @@ class PQLTrainer(OfflineToOnlineTrainer):
         # torchrl calls this only when a checkpoint is due (at the interval, on a signal, at the end)
         if isinstance(self.optimization_stepper, UpdateStepper):
             self.optimization_stepper.check(self)
-        super().save_trainer(force_save=force_save)
+        if self.checkpoint_rotation is None:
+            return super().save_trainer(force_save=force_save)
+        step = self.completed_steps
+        ensure_space(self.checkpoint_rotation, step=step)
+        try:
+            super().save_trainer(force_save=force_save)
+        except (OSError, RuntimeError) as err:  # ENOSPC, EIO (torch.save raises RuntimeError from its writer)
+            raise CheckpointWriteError(
+                f"the step-{step} checkpoint could not be written to {self.checkpoint_rotation.directory} "
+                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}); nothing of it was kept, "
+                f"the last good checkpoint is {self.checkpoint_rotation.latest() or 'none'}") from err
 
 
 class TargetUpdatedInStep(TargetNetUpdater):
@@ -202,7 +213,7 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
         save_trainer_interval=cfg.trainer.checkpoint_interval,
         log_interval=cfg.logger.interval,
         logger=logger,
-        checkpoint=Checkpoint(),
+        checkpoint=VerifiedCheckpoint(),
         checkpoint_rotation=rotation,
         checkpoint_metadata=lambda t: _checkpoint_metadata(t, evaluation),
         auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
@@ -255,27 +266,33 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and
     :class:`NonFiniteError` (no checkpoint after the fault) on a NaN or inf.
     """
-    validate(cfg)
-    run_dir = _run_dir(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if cfg.trainer.threads:
-        torch.set_num_threads(cfg.trainer.threads)
-    flushing = denormals_flushed()
-    if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
-        log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
-            "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
     import os
 
-    wandb_mode = os.environ.get("WANDB_MODE")
-    try:
-        return _train(cfg, dataset, run_dir, resume=resume, log=log)
-    finally:
-        if cfg.trainer.flush_denormal and not flushing:
-            torch.set_flush_denormal(False)  # as the caller had it (this thread's setting)
-        if wandb_mode is None:  # as the caller had it (torchrl's offline WandbLogger sets it)
-            os.environ.pop("WANDB_MODE", None)
-        else:
-            os.environ["WANDB_MODE"] = wandb_mode
+    validate(cfg)
+    run_dir = _run_dir(cfg)
+    with hold(run_dir):  # one process per run directory; nothing in it is written before the checks
+        if resume:
+            for change in check_resume(cfg, run_dir):
+                log(f"resume: {change}")
+        elif (existing := BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=1).latest()) is not None:
+            raise RunExists(f"run directory {run_dir} holds a run ({existing.name}): continue it with --resume, "
+                            "or train in another --run-dir")
+        threads, flushing, wandb_mode = torch.get_num_threads(), denormals_flushed(), os.environ.get("WANDB_MODE")
+        if cfg.trainer.threads:
+            torch.set_num_threads(cfg.trainer.threads)
+        if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
+            log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
+                "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
+        try:
+            return _train(cfg, dataset, run_dir, resume=resume, log=log)
+        finally:  # as the caller had them
+            torch.set_num_threads(threads)
+            if cfg.trainer.flush_denormal and not flushing:
+                torch.set_flush_denormal(False)  # this thread's setting
+            if wandb_mode is None:  # torchrl's offline WandbLogger sets it
+                os.environ.pop("WANDB_MODE", None)
+            else:
+                os.environ["WANDB_MODE"] = wandb_mode
 
 
 def denormals_flushed() -> bool:
@@ -326,8 +343,12 @@ def configure(dataset: str, overrides=(), values: dict | None = None, *, preset:
     values, overrides = dict(values or {}), list(overrides)
     requested = apply(apply(PQLConfig(), values), overrides)  # before the preset: data_dir and task
     data_dir = pathlib.Path(data_dir or requested.data.data_dir or default_data_dir()).expanduser()
+    if ":" not in dataset and pathlib.Path(dataset).expanduser().is_file():  # kept absolute: config.json reads from anywhere
+        dataset = str(pathlib.Path(dataset).expanduser().resolve())
     loaded = load_dataset(dataset, data_dir=data_dir, task=requested.data.task)
     merged = {**(task_preset(loaded.name) if preset else {}), **values, "data.dataset": dataset}
+    if requested.data.data_dir:
+        merged["data.data_dir"] = str(data_dir.resolve())
     return apply(apply(PQLConfig(), merged), overrides), loaded
 
 
@@ -347,11 +368,12 @@ def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, 
     dataset = load_dataset(cfg.data.dataset, data_dir=data_dir, task=cfg.data.task)
     loss = build_loss(cfg, dataset)
     rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
-    checkpoint = Checkpoint(loss_module=loss)
+    checkpoint = VerifiedCheckpoint(loss_module=loss)
     if best:
         path = rotation.best()
         if path is None:
             raise FileNotFoundError(f"{run_dir} has no evaluated checkpoint (best needs one)")
+        verify(path)
         checkpoint.load(path, components=["loss_module"])
     else:
         path = restore_latest(checkpoint, rotation, log=lambda m: print(m, file=sys.stderr))

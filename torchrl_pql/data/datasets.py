@@ -243,9 +243,13 @@ def parse_ogbench_name(name: str, task: int | None = None) -> OGBenchName:
     ``singletask``) means its default task, as a single-task name without ``-taskN`` does."""
     match = re.fullmatch(r"(?P<env>[a-z0-9x-]+?)-(?P<type>[a-z]+)(?P<single>-singletask(?:-task(?P<task>\d+))?)?-v0", name)
     if match is None or match["env"] not in OGBENCH_DATASETS:
+        import difflib
+
+        env = match["env"] if match else name.split("-singletask")[0].rsplit("-v0", 1)[0]
+        close = difflib.get_close_matches(env, list(OGBENCH_DATASETS), n=1, cutoff=0.6)
         raise DatasetError(
             f"ogbench: {name!r} is not an official OGBench state-based dataset or single-task name such as "
-            f"{OGBENCH_EXAMPLE!r} (environments: {', '.join(OGBENCH_DATASETS)})"
+            f"{OGBENCH_EXAMPLE!r}{f' (did you mean {close[0]}?)' if close else ''} (environments: {', '.join(OGBENCH_DATASETS)})"
         )
     env, types = match["env"], OGBENCH_DATASETS[match["env"]]
     if match["type"] not in types:
