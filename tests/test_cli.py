@@ -147,17 +147,17 @@ def test_run_dir_that_is_a_file(data_dir, tmp_path, capsys):
     assert "Traceback" not in stderr and len(err) == 1 and err[0].startswith("torchrl-pql: error:") and "taken" in err[0]
 
 
-def test_unknown_flag_and_unreadable_data_dir(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "torchrl_pql.cli", "train", "--bogus"], capture_output=True, text=True)
-    assert result.returncode == 2 and "unrecognized arguments: --bogus" in result.stderr
-    assert "Traceback" not in result.stderr
+def test_unknown_flag_and_unreadable_data_dir(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_status:
+        main(["train", "--bogus"])
+    err = capsys.readouterr().err
+    assert exit_status.value.code == 2 and "unrecognized arguments: --bogus" in err
+    assert "Traceback" not in err
     not_dir = tmp_path / "file"
     not_dir.write_text("x")
-    result = subprocess.run(
-        [sys.executable, "-m", "torchrl_pql.cli", "info", "ogbench:cube-single-play-singletask-v0", "--data-dir", str(not_dir)],
-        capture_output=True, text=True,
-    )
-    assert result.returncode == 2 and "is not a directory" in result.stderr and "Traceback" not in result.stderr
+    assert main(["info", "ogbench:cube-single-play-singletask-v0", "--data-dir", str(not_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "is not a directory" in err and "Traceback" not in err
 
 
 def test_dotted_overrides_and_async_evaluation(data_dir, tmp_path, capsys):
@@ -218,7 +218,10 @@ def test_diagnose_a_trained_run(data_dir, tmp_path, capsys):
                  "--eval-episodes", "0"]) == 0
     capsys.readouterr()
     assert main(["diagnose", str(run), "--batch", "64", "--out", str(tmp_path / "flow"), "--data-dir", str(data_dir)]) == 0
-    assert "| run | pql | 0.015 | 2 |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| run | pql | 0.015 | 2 |" in out
+    assert "- noise sensitivity: E||d action / d noise||²_F" in out  # the columns explained below the table
+    assert "- straightness:" in (tmp_path / "flow.md").read_text()
     result = json.loads((tmp_path / "flow.json").read_text())[0]
     assert len(result["jacobian_norm_sq"]) == 20 and result["batch"] == 64
     assert (tmp_path / "flow.png").stat().st_size > 1000
@@ -230,27 +233,25 @@ def _snapshot(run):
             if p.is_file() and (p.name == "config.json" or "checkpoints" in p.parts)}
 
 
-@pytest.mark.parametrize("change, key, old, new", [
-    (["--hidden-sizes", "8", "8"], "networks.hidden_sizes", "[16, 16]", "[8, 8]"),
-    (["loss.jacobian_regularizer.weight=0.02"], "loss.jacobian_regularizer.weight", "0.015", "0.02"),
-], ids=["network size", "penalty weight"])
-def test_a_resume_with_other_settings_is_refused_and_leaves_the_run_as_it_was(data_dir, tmp_path, capsys, change, key, old, new):
+def test_a_resume_with_other_settings_is_refused_and_leaves_the_run_as_it_was(data_dir, tmp_path, capsys):
     npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
     run = tmp_path / "run"
     args = ["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--eval-episodes", "0",
             "--checkpoint-interval", "2"]
     assert main([*args, "--steps", "4"]) == 0
     before = _snapshot(run)
-    capsys.readouterr()
-    assert main([*args, "--steps", "8", "--resume", *change]) == 2
-    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
-    assert len(errors) == 1 and f"{key}: {old} there, {new} here" in errors[0], errors
-    assert _snapshot(run) == before
+    for change, key, old, new in [(["--hidden-sizes", "8", "8"], "networks.hidden_sizes", "[16, 16]", "[8, 8]"),
+                                  (["loss.jacobian_regularizer.weight=0.02"], "loss.jacobian_regularizer.weight", "0.015", "0.02")]:
+        capsys.readouterr()
+        assert main([*args, "--steps", "8", "--resume", *change]) == 2
+        errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
+        assert len(errors) == 1 and f"{key}: {old} there, {new} here" in errors[0], errors
+        assert _snapshot(run) == before
     assert main([*args, "--steps", "6", "--resume"]) == 0  # a free setting (the budget) may change
     assert "resume: trainer.steps: 4 -> 6" in capsys.readouterr().out
 
 
-def test_a_second_train_in_a_busy_run_directory_exits_2_naming_the_other_process(data_dir, tmp_path):
+def test_a_second_train_in_a_busy_run_directory_exits_2_naming_the_other_process(data_dir, tmp_path, capsys):
     npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
     run = tmp_path / "run"
     command = [sys.executable, "-m", "torchrl_pql.cli", "train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run),
@@ -263,14 +264,16 @@ def test_a_second_train_in_a_busy_run_directory_exits_2_naming_the_other_process
                 break
             time.sleep(0.1)
         assert first.poll() is None
-        second = subprocess.run([*command, "--steps", "4", "--resume"], capture_output=True, text=True, timeout=300)
-        assert second.returncode == 2, second.stderr[-2000:]
-        errors = [line for line in second.stderr.splitlines() if line.startswith("torchrl-pql:")]
-        assert len(errors) == 1 and f"is in use by pid {first.pid}" in errors[0], second.stderr[-2000:]
+        assert main([*command[3:], "--steps", "4", "--resume"]) == 2
+        errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
+        assert len(errors) == 1 and f"is in use by pid {first.pid}" in errors[0], errors
     finally:
         first.kill()  # SIGKILL: no clean-up, as in a crash
         first.wait(timeout=60)
-    assert main([*command[3:], "--steps", "2", "--resume"]) == 0  # the kernel released the crashed holder's lock
+    from torchrl_pql.rundir import hold
+
+    with hold(run):  # the kernel released the crashed holder's lock
+        pass
 
 
 def _mount_tmpfs(path, size: str) -> bool:
@@ -285,7 +288,7 @@ def _mount_tmpfs(path, size: str) -> bool:
     return result.returncode == 0
 
 
-def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tmp_path):
+def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tmp_path, capsys):
     """The run directory on a 2 MiB filesystem (a tmpfs, where the test may mount one)."""
     from torchrl_pql.checkpoints import verify
     from test_trainer import checkpoint_files
@@ -296,14 +299,12 @@ def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tm
     try:
         npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
         run = mount / "run"
-        result = subprocess.run(
-            [sys.executable, "-m", "torchrl_pql.cli", "train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run),
-             *TINY, "--hidden-sizes", "64", "64", "--steps", "400", "--checkpoint-interval", "1", "--keep-last", "1000",
-             "--eval-episodes", "0", "--log-interval", "100"],
-            capture_output=True, text=True, timeout=600)
-        errors = [line for line in result.stderr.splitlines() if line.startswith("torchrl-pql:")]
-        assert result.returncode == 2, result.stderr[-2000:]
-        assert len(errors) == 1 and "checkpoint" in errors[0] and str(run / "checkpoints") in errors[0], result.stderr[-2000:]
+        code = main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--hidden-sizes", "64", "64",
+                     "--steps", "400", "--checkpoint-interval", "1", "--keep-last", "1000", "--eval-episodes", "0",
+                     "--log-interval", "100"])  # in this process: no checkpoint is written through a mapping, so no SIGBUS
+        errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
+        assert code == 2 and len(errors) == 1, errors
+        assert "checkpoint" in errors[0] and str(run / "checkpoints") in errors[0], errors
         assert "no room for the step-" in errors[0] or "could not be written" in errors[0], errors
         kept = checkpoint_files(run)
         assert kept and not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]

@@ -262,12 +262,12 @@ def cmd_diagnose(args) -> int:
 
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
     results = [diagnostics.diagnose_run(run, batch=args.batch, best=args.best, data_dir=data_dir) for run in args.run_dirs]
-    print(diagnostics.to_markdown(results))
+    print(diagnostics.to_markdown(results) + diagnostics.LEGEND)
     if args.out:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".json").write_text(json.dumps(results, indent=2))
-        out.with_suffix(".md").write_text(diagnostics.to_markdown(results))
+        out.with_suffix(".md").write_text(diagnostics.to_markdown(results) + diagnostics.LEGEND)
         print(diagnostics.plot(results, out.with_suffix(".png")))
     return 0
 

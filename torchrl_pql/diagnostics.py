@@ -134,3 +134,16 @@ def to_markdown(results: list[dict]) -> str:
                      f"{j[0.0]:.2f} / {j[0.5]:.2f} / {j[0.95]:.2f} | {fit[0.5]:.3f} / {fit[0.95]:.3f} | {r['straightness']:.3f} ({r['straightness_relative']:.3f}) | "
                      f"{r['flow_noise_sensitivity']:.3f} / {r['one_step_noise_sensitivity']:.3f} | {r['action_mse']:.4f} |")
     return "\n".join(lines) + "\n"
+
+
+# what the columns of to_markdown's table say; torchrl-pql diagnose prints and writes it below the table
+LEGEND = """
+- ||J||²: E||du/da_t||²_F, the velocity's Jacobian at the interpolant a_t, exact, at three t; the ideal single-mode
+  flow has d / (1 - t)²: a large value near t = 1 is the flow contracting onto the data.
+- flow loss: the flow-matching error at that t (where the fit is lost).
+- straightness: how much the Euler path's velocity changes from step to step (0: a straight path); relative: over the
+  path's squared length.
+- noise sensitivity: E||d action / d noise||²_F, how much the action follows the initial noise (d for the identity,
+  0 for a deterministic policy), for the 10-step flow and the distilled one-step actor.
+- flow action MSE: the flow's 10-step action against the dataset's, per action coordinate.
+"""
