@@ -230,6 +230,12 @@ def test_collecting_a_results_folder_finds_every_run(tmp_path):
     found = study.collect_dir(sweep.results_dir)
     assert found == study.collect(sweep, runs)
     assert list(found["ogbench-t1"]) == ["pql+loss.jacobian_regularizer.weight=0.003", "fql"]  # PQL's variants first
+    other = next(r for r in runs if r.group == "ogbench-t2")
+    stored = json.loads(sweep.result_file(other).read_text())
+    stored["base"] = ["trainer.steps=40000"]  # as a sweep with settings of its own wrote it
+    sweep.result_file(other).write_text(json.dumps(stored))
+    assert "ogbench-t2" not in study.collect(sweep, runs)  # not this sweep's settings ...
+    assert study.collect_dir(sweep.results_dir)["ogbench-t2"]["pql"]["seeds"] == [0]  # ... but the folder's result
     (sweep.results_dir / "ogbench-t2" / "pql-seed0.json").rename(sweep.results_dir / "ogbench-t2" / "fql-seed0.json")
     with pytest.raises(ValueError, match="holds the result of ogbench-t2/pql-seed0"):
         study.collect_dir(sweep.results_dir)

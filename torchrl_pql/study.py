@@ -80,7 +80,7 @@ def collect_dir(results_dir) -> dict:
         runs.append(run)
     order = {spec: i for i, spec in enumerate(NAMES)}  # PQL's variants first, in the paper's order
     runs.sort(key=lambda r: (order.get(r.spec.split("+")[0], len(order)), r.spec, r.seed))
-    return collect(Sweep(results_dir.parent, results_dir), runs)
+    return collect(Sweep(results_dir.parent, results_dir, match_settings=False), runs)
 
 
 def _matrix(table: dict, spec: str, tasks: list[str], key=lambda row, i: row["final"][i]):

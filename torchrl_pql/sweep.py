@@ -116,6 +116,7 @@ class Sweep:
     base: tuple[str, ...] = ()  # key=value overrides for every run
     final_episodes: int = 0  # a final evaluation with this many episodes (0: the last training evaluation)
     data_dir: str | None = None
+    match_settings: bool = True  # False: any stored result is read (tables over the results of several sweeps)
 
     def __post_init__(self):
         self.sweep_dir = pathlib.Path(self.sweep_dir)
@@ -134,7 +135,7 @@ class Sweep:
         if not path.exists():
             return None
         result = json.loads(path.read_text())
-        return result if self.matches(run, result) else None
+        return result if not self.match_settings or self.matches(run, result) else None
 
     def matches(self, run: Run, result: dict) -> bool:
         _, overrides = parse_variant(run.spec)
