@@ -36,7 +36,8 @@ from torchrl_pql.data.datasets import default_data_dir
 from torchrl_pql.study import collect_dir
 from torchrl_pql.sweep import Run
 
-R = "pql+loss.jacobian_regularizer"
+J = "loss.jacobian_regularizer"
+R = f"pql+{J}"
 # (variant spec, what it changes); the study's four methods frame the options
 OPTIONS = [
     ("pql", "PQL: the paper's defaults (λ 0.015 per coordinate)"),
@@ -49,11 +50,11 @@ OPTIONS = [
     (f"{R}.time=shared", "penalty at the flow term's Beta t (shared)"),
     (f"{R}.num_probes=4", "4 Hutchinson probes"),
     (f"{R}.probe=rademacher", "Rademacher probes"),
-    (f"{R}.target=endpoint+{R}.weight=0.1", "endpoint penalty ||I + (1 - t) J||², λ 0.1"),
-    (f"{R}.target=endpoint+{R}.weight=1", "endpoint penalty, λ 1"),
-    (f"{R}.target=endpoint+{R}.weight=10", "endpoint penalty, λ 10"),
+    (f"{R}.target=endpoint+{J}.weight=0.1", "endpoint penalty ||I + (1 - t) J||², λ 0.1"),
+    (f"{R}.target=endpoint+{J}.weight=1", "endpoint penalty, λ 1"),
+    (f"{R}.target=endpoint+{J}.weight=10", "endpoint penalty, λ 10"),
     (f"{R}.time_power=2", "velocity penalty weighted by (1 - t)², λ 0.015"),
-    (f"{R}.time_power=2+{R}.weight=0.1", "velocity penalty weighted by (1 - t)², λ 0.1"),
+    (f"{R}.time_power=2+{J}.weight=0.1", "velocity penalty weighted by (1 - t)², λ 0.1"),
     ("uniform_time", "uniform flow time (PQL-Beta)"),
     ("fql", "FQL"),
     ("uniform_time+loss.jacobian_regularizer.weight=0", "uniform time, λ 0, penalty logged (FQL's losses)"),
