@@ -236,6 +236,8 @@ def test_collecting_a_results_folder_finds_every_run(tmp_path):
     sweep.result_file(other).write_text(json.dumps(stored))
     assert "ogbench-t2" not in study.collect(sweep, runs)  # not this sweep's settings ...
     assert study.collect_dir(sweep.results_dir)["ogbench-t2"]["pql"]["seeds"] == [0]  # ... but the folder's result
+    # a result written before results recorded their settings (no "base") is taken as the run's by any sweep
+    assert Sweep(tmp_path, base=("trainer.steps=40000",)).result(runs[0]) is not None
     (sweep.results_dir / "ogbench-t2" / "pql-seed0.json").rename(sweep.results_dir / "ogbench-t2" / "fql-seed0.json")
     with pytest.raises(ValueError, match="holds the result of ogbench-t2/pql-seed0"):
         study.collect_dir(sweep.results_dir)

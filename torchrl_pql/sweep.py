@@ -138,6 +138,8 @@ class Sweep:
         return result if not self.match_settings or self.matches(run, result) else None
 
     def matches(self, run: Run, result: dict) -> bool:
+        if "base" not in result:  # written before results recorded their settings: taken as the run's
+            return True
         _, overrides = parse_variant(run.spec)
         return settings([*result.get("base", []), *result.get("overrides", [])]) == settings([*self.base, *overrides])
 
