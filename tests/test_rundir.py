@@ -49,6 +49,15 @@ def test_only_the_free_settings_may_change_on_resume(tmp_path):
     assert not {"trainer.seed", "trainer.tau", "data.batch_size", "data.task", "data.dataset"} & set(free)
 
 
+def test_a_run_saved_with_a_relative_dataset_path_resumes_with_the_absolute_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data.npz").write_bytes(b"")
+    (tmp_path / "config.json").write_text(json.dumps(to_dict(config(tmp_path, **{"data.dataset": "data.npz"}))))
+    assert check_resume(config(tmp_path, **{"data.dataset": str(tmp_path / "data.npz")}), tmp_path) == []
+    with pytest.raises(ResumeMismatch, match="data.dataset: 'data.npz' there, 'other.npz' here"):
+        check_resume(config(tmp_path, **{"data.dataset": "other.npz"}), tmp_path)
+
+
 def test_an_unreadable_config_is_named(tmp_path):
     (tmp_path / "config.json").write_text('{"networks": {"hidden_sizes": "wide"}}')
     with pytest.raises(ResumeMismatch, match=r"config.json is not a readable torchrl_pql config"):

@@ -81,6 +81,8 @@ def check_resume(cfg, run_dir: pathlib.Path) -> list[str]:
     fixed, free = [], []
     for path, f in leaves():
         old, new = get(saved, path), get(cfg, path)
+        if path == "data.dataset" and _same_file(old, new):  # a run saved with a relative path (older releases)
+            continue
         if old != new:
             (free if f.metadata.get("free_on_resume") else fixed).append(f"{path}: {old!r} -> {new!r}")
     if fixed:
@@ -88,6 +90,12 @@ def check_resume(cfg, run_dir: pathlib.Path) -> list[str]:
             f"resume: {run_dir} was trained with other settings: {'; '.join(s.replace(' -> ', ' there, ', 1) + ' here' for s in fixed)}; "
             "resume with the run's values, or train a new --run-dir")
     return free
+
+
+def _same_file(old, new) -> bool:
+    if not isinstance(old, str) or not isinstance(new, str) or ":" in old or ":" in new:
+        return False
+    return pathlib.Path(old).expanduser().resolve() == pathlib.Path(new).expanduser().resolve()
 
 
 __all__ = ["RunDirBusy", "RunExists", "check_resume", "hold"]
