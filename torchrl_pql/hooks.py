@@ -17,7 +17,6 @@ from __future__ import annotations
 import json
 import time
 
-import torch
 from torchrl.trainers import EvaluatorHook, OptimizationStepper, TrainerHookBase
 
 from torchrl_pql.evaluate import scores

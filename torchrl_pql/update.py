@@ -18,7 +18,7 @@ Between boundaries nothing reads a tensor on the host (``tests/test_update.py`` 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
 from torchrl_pql.hooks import NonFiniteError
 
