@@ -136,11 +136,12 @@ def verify_component(path: pathlib.Path) -> None:
                 raise CheckpointDamaged(f"{file} is {'missing' if actual is None else f'{actual} bytes'}, {size} were written")
 
 
-def verify(path: pathlib.Path) -> None:
-    """Checks every component of the checkpoint at ``path`` (:func:`verify_component`)."""
+def verify(path: pathlib.Path) -> dict:
+    """Checks every component of the checkpoint at ``path`` (:func:`verify_component`); returns its manifest."""
     manifest = Checkpoint.manifest(path)
     for record in manifest["components"].values():
         verify_component(pathlib.Path(path) / record["path"])
+    return manifest
 
 
 def checkpoint_size(path: pathlib.Path) -> int:
@@ -176,12 +177,12 @@ def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=pri
     """
     for path in reversed(rotation.checkpoints()):
         try:
-            verify(path)
-            saved = set(Checkpoint.manifest(path)["components"])
+            records = verify(path)["components"]
         except Exception as err:  # CheckpointDamaged, or torchrl's CheckpointError on the manifest
             log(f"warning: checkpoint {path} is corrupt or truncated ({_first_line(err)}); trying the previous one")
             continue
-        verified = all((path / record["path"] / CHECKSUMS).is_file() for record in Checkpoint.manifest(path)["components"].values())
+        saved = set(records)
+        verified = all((path / record["path"] / CHECKSUMS).is_file() for record in records.values())
         try:
             names = {n for n in checkpoint.components if n in saved and n != "rng"}
             checkpoint.load(path, components=names)
