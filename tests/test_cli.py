@@ -41,11 +41,13 @@ def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
     assert metrics["train"][-1]["step"] == 8
     assert (run / "curves.png").stat().st_size > 1000
     assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(data_dir)]) == 0
-    result = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    result = json.loads(captured.out)
     assert result["step"] == 8 and 0 <= result["success"] <= 100
+    assert "eval: 100%" in captured.err and "1/1" in captured.err  # the progress bar, in episodes
 
 
-def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir):
+def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir, capsys):
     """``success`` is declared with the (1,) shape the env writes: torchrl inferred (), and the
     collector's preallocated rollout was resized on every evaluation (deprecated in torch)."""
     import warnings
@@ -64,8 +66,11 @@ def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir):
         warnings.filterwarnings("error", "An output with one or more elements was resized")
         check_env_specs(env)
         assert env.rollout(5)["next", "success"].shape == (5, 1)
-        result = evaluate(actor, data, episodes=1)  # through torchrl's Evaluator and its collector
-    assert result["episode_length"] == 200 and result["success"] in (0.0, 100.0)
+        result = evaluate(actor, data, episodes=2, progress=True)  # through torchrl's Evaluator and its collector
+    assert result["episode_length"] == 200 and result["success"] in (0.0, 50.0, 100.0)
+    bar = capsys.readouterr().err.replace("\r", "\n").splitlines()
+    counts = [line.split("|")[2].split()[0] for line in bar if line.startswith("eval:")]
+    assert counts[0] == "0/2" and counts[-1] == "2/2" and set(counts) <= {"0/2", "1/2", "2/2"}
 
 
 @pytest.mark.slow

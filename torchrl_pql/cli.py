@@ -109,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation environment")
     evaluate.add_argument("--best", action="store_true", help="the checkpoint with the best evaluation instead of the newest")
     evaluate.add_argument("--data-dir", help="where the run's dataset is (default: the run's own)")
+    evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     generate = commands.add_parser("generate", help="regenerate an OGBench manipulation play dataset")
     generate.add_argument("env", choices=ENVS)
@@ -204,7 +205,8 @@ def cmd_eval(args) -> int:
 
     run_dir = pathlib.Path(args.run_dir)
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
-    result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir)
+    result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir,
+                          progress=not args.no_progress)
     print(json.dumps({"run": str(run_dir), **result}, indent=2))
     return 0
 

@@ -69,15 +69,33 @@ class SuccessInfo(gymnasium.Wrapper):
         return obs, reward, terminated, truncated, self._fix(info)
 
 
-def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None):
+class EpisodeEnd(gymnasium.Wrapper):
+    """Calls ``callback()`` when an episode ends (terminated or truncated): ``torchrl-pql eval``'s
+    progress bar. Written here because torchrl's ``Evaluator`` reports nothing until it is done."""
+
+    def __init__(self, env, callback) -> None:
+        super().__init__(env)
+        self.callback = callback
+
+    def step(self, action):
+        out = self.env.step(action)
+        if out[2] or out[3]:
+            self.callback()
+        return out
+
+
+def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, on_episode_end=None):
     """The dataset's evaluation environment as a TorchRL env with float32
     observations and actions in [-1, 1] (:func:`action_scaling`), and its episode step limit.
     A dict observation is concatenated into ``observation`` in the dataset's order
-    (``dataset.observation_keys``), as the dataset flattened it."""
+    (``dataset.observation_keys``), as the dataset flattened it. ``on_episode_end()`` is called at
+    the end of each episode."""
     gym_env = dataset.make_env()
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
     if dataset.kind == "ogbench":
         gym_env = SuccessInfo(gym_env)
+    if on_episode_end is not None:
+        gym_env = EpisodeEnd(gym_env, on_episode_end)
     env = GymWrapper(gym_env, device="cpu")
     if dataset.kind == "ogbench":
         # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's
@@ -104,7 +122,7 @@ def _success(trajectories: TensorDictBase) -> dict[str, float]:
     return {"success": 100.0 * flags[torch.arange(mask.shape[0]), last].float().mean().item()}
 
 
-def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0) -> Evaluator:
+def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0, on_episode_end=None) -> Evaluator:
     """A torchrl Evaluator of the one-step policy on the dataset's environment.
 
     It holds its own copy of the policy; :meth:`Evaluator.evaluate` and
@@ -115,7 +133,7 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
     """
     _, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
     return Evaluator(
-        lambda: make_torchrl_env(dataset, seed=seed)[0],
+        lambda: make_torchrl_env(dataset, seed=seed, on_episode_end=on_episode_end)[0],
         policy_factory=lambda env: EvalPolicy(actor_network, seed=seed),
         num_trajectories=episodes,
         max_steps=max_steps,
@@ -139,10 +157,16 @@ def scores(result: dict, dataset: OfflineDataset) -> dict[str, float]:
     return out
 
 
-def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int = 0) -> dict[str, float]:
-    """Blocking evaluation of ``episodes`` episodes (what ``torchrl-pql eval`` runs)."""
-    evaluator = make_evaluator(dataset, actor_network, episodes=episodes, seed=seed)
+def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int = 0, progress: bool = False) -> dict[str, float]:
+    """Blocking evaluation of ``episodes`` episodes (what ``torchrl-pql eval`` runs), with a
+    progress bar of finished episodes if ``progress``."""
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=episodes, desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
+    evaluator = make_evaluator(dataset, actor_network, episodes=episodes, seed=seed,
+                               on_episode_end=lambda: bar.update(1) if bar.n < episodes else None)
     try:
         return scores(evaluator.evaluate(Evaluator.extract_weights(actor_network)), dataset)
     finally:
         evaluator.shutdown()
+        bar.close()

@@ -382,13 +382,13 @@ def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, 
     return cfg, dataset, loss, path
 
 
-def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None) -> dict:
+def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None, progress: bool = False) -> dict:
     """Evaluates a run directory's newest readable (or best-evaluated) checkpoint on the
     dataset's environment; returns the checkpoint's name and step with the scores."""
     from torchrl_pql.evaluate import evaluate
 
     _, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
-    result = evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed)
+    result = evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed, progress=progress)
     return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
 
 
