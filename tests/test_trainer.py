@@ -2,6 +2,7 @@
 verified checkpoints, non-finite values stop the run, signals checkpoint, large lambda stays finite."""
 import math
 import os
+import pathlib
 import signal
 import subprocess
 import sys
@@ -318,3 +319,24 @@ def test_a_fault_between_log_rows_is_named_at_the_next_row_and_never_saved(tmp_p
     after = load_latest_checkpoint(tmp_path)
     assert after["step"] == 10 and all(torch.equal(before[k], after["loss"][k]) for k in before)
     assert [f.name for f in checkpoint_files(tmp_path)] == ["checkpoint-000000000010"]
+
+
+def test_a_checkpoint_of_release_0_1_0_resumes_exactly(tmp_path):
+    """``tests/fixtures/run-0.1.0`` is a 10-step run (eager, one thread) written by release 0.1.0,
+    with the losses of steps 11-20 of the same run uninterrupted: a refactor that changes the
+    checkpoint's layout, a component's name or the random stream breaks this."""
+    import json
+    import shutil
+
+    fixture = pathlib.Path(__file__).parent / "fixtures" / "run-0.1.0"
+    run = shutil.copytree(fixture, tmp_path / "run")
+    logs = []
+    resumed = train(config(run, compile=False, threads=1), synthetic_dataset(), resume=True, log=logs.append)
+    assert any(line.startswith(f"resumed {run} at step 10 (checkpoint-000000000010)") for line in logs), logs
+    expected = json.loads((fixture / "uninterrupted.json").read_text())
+    assert [r["step"] for r in resumed["train"]] == list(range(1, 21))
+    assert resumed["train"][:10] == json.loads((fixture / "metrics.json").read_text())["train"]  # the checkpointed history
+    for want, got in zip(expected, resumed["train"][10:], strict=True):
+        assert got["step"] == want["step"]
+        for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue"):
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-7), (got["step"], key)
