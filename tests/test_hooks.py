@@ -41,13 +41,15 @@ def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_ru
     trainer.train()
     assert torchrl_alone.steps == [0]  # only its end-of-run call, at collected_frames == 0
 
-    trainer = make_trainer(config(tmp_path / "ours", steps=7), data)
+    trainer = make_trainer(config(tmp_path / "ours", steps=7, logger="csv"), data)
     ours = CountingEvaluator()
     StepEvaluatorHook(ours, every_steps=2, last_step=7, synchronous=True, dataset=data,
                       history=trainer.train_log.history, log=lambda m: None).register(trainer)
     trainer.train()
     assert ours.steps == [2, 4, 6, 7]
     assert [r["step"] for r in trainer.train_log.history["eval"]] == [2, 4, 6, 7]
+    logged = (tmp_path / "ours" / "logs" / "scalars" / "evaluation" / "reward.csv").read_text().split()
+    assert [int(row.split(",")[0]) for row in logged] == [2, 4, 6, 7]  # torchrl's evaluation/<metric> names
 
 
 def test_keep_best_keeps_the_best_evaluated_checkpoint(tmp_path):
@@ -111,7 +113,7 @@ def test_a_resume_evaluates_on_the_interval_it_is_given(tmp_path):
         StepEvaluatorHook(evaluator, every_steps=every, last_step=steps, synchronous=True, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
-            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+            assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
         trainer.train()
         return evaluator.steps
 
@@ -133,7 +135,7 @@ def test_a_resume_at_the_last_step_does_not_evaluate_that_step_again(tmp_path):
         StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=True, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
-            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+            assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
             assert trainer.completed_steps == 6
         trainer.train()
         return evaluator.steps, [r["step"] for r in trainer.train_log.history["eval"]]
@@ -176,7 +178,7 @@ def test_a_resume_at_the_last_step_evaluates_it_when_its_checkpoint_has_no_resul
         StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
-            assert restore_latest(trainer.checkpoint, trainer.rotation, log=lambda m: None) is not None
+            assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
             assert [r["step"] for r in trainer.train_log.history["eval"]] == [3]  # checkpointed before 6's result
         trainer.train()
         return evaluator.steps, [r["step"] for r in trainer.train_log.history["eval"]]

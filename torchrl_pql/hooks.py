@@ -7,8 +7,8 @@ Each has a test of what torchrl does alone (``tests/test_hooks.py``):
   or checkpoint, naming it and the step;
 - :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
   losses) to the logger, the progress bar and ``metrics.json``;
-- :class:`StepEvaluatorHook`: torchrl's ``EvaluatorHook`` counted in gradient
-  steps (torchrl's counts collected frames, which stay 0 while training offline).
+- :class:`StepEvaluatorHook`: evaluation by torchrl's ``Evaluator`` counted in gradient
+  steps (torchrl's ``EvaluatorHook`` counts collected frames, which stay 0 while training offline).
 
 Checkpoints (verification, rotation, restore) are ``torchrl_pql.checkpoints``.
 """
@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import time
 
-from torchrl.trainers import EvaluatorHook, OptimizationStepper, TrainerHookBase
+from torchrl.trainers import OptimizationStepper, TrainerHookBase
 
 from torchrl_pql.evaluate import scores
 
@@ -46,9 +46,6 @@ class UpdateStepper(OptimizationStepper):
     def __init__(self, update, *, check_every: int, last_step: int) -> None:
         self.update, self.check_every, self.last_step = update, check_every, last_step
 
-    def setup(self) -> None:
-        self.update.start_at(self._trainer.completed_steps)
-
     def step(self, trainer, sub_batch):
         losses = self.update(sub_batch)
         step = trainer.completed_steps
@@ -65,7 +62,7 @@ class UpdateStepper(OptimizationStepper):
 
     def register(self, trainer, name: str = "optimization_stepper") -> None:
         super().register(trainer, name)
-        trainer.register_op("setup", self.setup)
+        trainer.register_op("setup", lambda: self.update.start_at(trainer.completed_steps))
 
 
 class TrainLog(TrainerHookBase):
@@ -73,11 +70,10 @@ class TrainLog(TrainerHookBase):
     outputs' means and (online) the environment steps collected, to the logger (``train/<key>``) and the run's history; the
     progress bar every step. The history is checkpointed with the run."""
 
-    def __init__(self, trainer, *, interval: int, total: int, progress: bool, logger=None) -> None:
-        self.trainer, self.interval, self.total, self.progress, self.logger = trainer, interval, total, progress, logger
+    def __init__(self, *, interval: int, total: int, progress: bool, logger=None) -> None:
+        self.interval, self.total, self.progress, self.logger = interval, total, progress, logger
         self.history: dict[str, list] = {"train": [], "eval": []}
-        self.bar = None
-        self._window = None
+        self.trainer = self.bar = self._window = None
 
     def setup(self) -> None:
         from tqdm.auto import tqdm
@@ -115,84 +111,104 @@ class TrainLog(TrainerHookBase):
         self.history.update(json.loads(state_dict["history"]))
 
     def register(self, trainer, name: str = "train_log") -> None:
+        self.trainer = trainer
         trainer.register_module(name, self)
         trainer.register_op("setup", self.setup)
         trainer.register_op("post_optim_complete_log", self)
         trainer.register_op("shutdown", self.close)
 
 
-class StepEvaluatorHook(EvaluatorHook):
-    """torchrl's ``EvaluatorHook``, scheduled by gradient steps instead of collected frames.
+class StepEvaluatorHook(TrainerHookBase):
+    """Evaluation through torchrl's :class:`~torchrl.collectors.Evaluator`, scheduled by gradient steps.
 
-    torchrl's hook runs at ``post_steps`` and counts ``collected_frames``; an
-    offline run has neither (``tests/test_trainer.py`` shows it never
-    evaluates), so this one runs after each update (``post_optim``, after the
-    target update). It evaluates every ``every_frames`` steps, at the last
-    step and at the steps in ``also_at`` (the end of the offline phase), before
-    that step's checkpoint is written. ``synchronous`` evaluations
-    pause training; otherwise torchrl's Evaluator runs them in its thread and
-    results are logged when they arrive (so checkpoints carry no score for
-    ``keep_best``). A run stopped by a signal or an error is not evaluated at its
-    stop step.
+    torchrl's ``EvaluatorHook`` runs at ``post_steps`` and counts ``collected_frames``; an offline
+    run has neither (``tests/test_hooks.py`` shows it never evaluates), and its scheduling is in
+    private methods, so this is a hook of its own on the Evaluator's public API (upstream: an
+    ``EvaluatorHook`` that counts optimizer steps). It runs after each update (``post_optim``,
+    after the target update) and evaluates every ``every_steps`` steps, at the last step and at
+    the steps in ``also_at`` (the end of the offline phase), before that step's checkpoint is
+    written. ``synchronous`` evaluations pause training; otherwise the Evaluator runs them in its
+    thread and results are logged when they arrive (so checkpoints carry no score for
+    ``keep_best``). A run stopped by a signal or an error is not evaluated at its stop step.
+    Results go to the trainer's logger as ``evaluation/<metric>`` (torchrl's names) and to
+    ``history["eval"]``; the checkpointed state has ``EvaluatorHook``'s keys.
     """
 
     def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print,
-                 also_at: tuple[int, ...] = ()):
-        super().__init__(evaluator, every_frames=every_steps)
-        self.milestones = {last_step, *also_at}
-        self.last_step, self.synchronous, self.dataset, self.history, self.log = last_step, synchronous, dataset, history, log
+                 also_at: tuple[int, ...] = (), wait_at_end_timeout: float = 60.0):
+        self.evaluator, self.every_steps, self.milestones = evaluator, every_steps, {last_step, *also_at}
+        self.synchronous, self.dataset, self.history, self.log = synchronous, dataset, history, log
+        self.wait_at_end_timeout = wait_at_end_timeout
+        self.next_due, self.last_triggered, self.last_completed = every_steps, None, None
+        self.trainer = None
 
-    def _log_result(self, result) -> None:
-        super()._log_result(result)
+    def weights(self):
+        from torchrl.collectors import Evaluator
+
+        return Evaluator.extract_weights(self.trainer.loss_module.actor_network)
+
+    def log_result(self, result) -> None:
         step = int(result["eval/step"])
+        self.last_completed = step
+        self.next_due = max(self.next_due, (step // self.every_steps + 1) * self.every_steps)
+        if self.trainer.logger is not None:
+            self.trainer.logger.log_metrics({f"evaluation/{k.partition('/')[2] or k}": v for k, v in result.items()}, step=step)
         row = {"step": step, **scores(result, self.dataset)}
         self.history["eval"].append(row)
         self.log(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k != "step"))
 
-    def _schedule(self) -> None:
-        self._poll()
-        step = self._trainer.completed_steps
-        due = step >= self._next_due_frame or (step in self.milestones and self._last_triggered_frame != step)
-        if not due or self.evaluator.pending or self._awaiting:
+    def poll(self) -> None:
+        while (result := self.evaluator.poll()) is not None:
+            self.log_result(result)
+
+    @property
+    def awaiting(self) -> bool:
+        """A triggered evaluation whose result has not been logged. torchrl's Evaluator clears
+        ``pending`` up to 0.1 s before its result can be polled: ``pending`` alone would start
+        another evaluation in that window, and miss the last result at the end."""
+        return self.last_triggered is not None and self.last_triggered != self.last_completed
+
+    def evaluate_now(self, step: int) -> None:
+        self.last_triggered = step
+        self.log_result(self.evaluator.evaluate(self.weights(), step=step))
+
+    def schedule(self) -> None:
+        self.poll()
+        step = self.trainer.completed_steps
+        due = step >= self.next_due or (step in self.milestones and self.last_triggered != step)
+        if not due or self.evaluator.pending or self.awaiting:
             return
         if self.synchronous:
-            self._last_triggered_frame = step
-            self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
-        else:
-            self._trigger(step)
+            self.evaluate_now(step)
+        elif self.evaluator.trigger_eval(self.weights(), step=step):
+            self.last_triggered = step
 
-    def _setup(self) -> None:
-        # Nothing to evaluate before the first step. The next evaluation follows the configured
-        # interval from the step reached: torchrl's hook restores the next due step of the run
-        # that wrote the checkpoint, so a resume with another eval.interval kept the old one.
-        step = self._trainer.completed_steps
-        self._next_due_frame = (step // self.every_frames + 1) * self.every_frames
+    def setup(self) -> None:
+        # Nothing to evaluate before the first step; the next evaluation follows the configured
+        # interval from the step reached (torchrl's hook restores the next due step of the run
+        # that wrote the checkpoint, so a resume with another eval.interval kept the old one).
+        self.next_due = (self.trainer.completed_steps // self.every_steps + 1) * self.every_steps
 
-    def _shutdown(self) -> None:
+    def shutdown(self) -> None:
         try:
-            if not self._trainer._stop_training:
-                self._drain()  # asynchronous results still on their way
-                while self._awaiting and (result := self.evaluator.wait(timeout=self.wait_at_end_timeout)) is not None:
-                    self._log_result(result)
-                step = self._trainer.completed_steps
-                if self._last_triggered_frame != step:  # the last step's evaluation was skipped while one ran
-                    self._last_triggered_frame = step
-                    self._log_result(self.evaluator.evaluate(self._policy_weights(), step=step))
+            if self.trainer.stop_reason is None:
+                self.poll()
+                while self.awaiting and (result := self.evaluator.wait(timeout=self.wait_at_end_timeout)) is not None:
+                    self.log_result(result)
+                if self.last_triggered != self.trainer.completed_steps:  # skipped while another one ran
+                    self.evaluate_now(self.trainer.completed_steps)
         finally:
             self.evaluator.shutdown()
 
-    @property
-    def _awaiting(self) -> bool:
-        """A triggered evaluation whose result has not been logged. torchrl's Evaluator clears
-        ``pending`` up to 0.1 s before its result can be polled; in that window torchrl's hook
-        would start another evaluation, and its drain at the end can miss the last result."""
-        return self._last_triggered_frame is not None and self._last_triggered_frame != self._last_completed_frame
+    def state_dict(self):
+        return {"next_due_frame": self.next_due, "last_completed_frame": self.last_completed}
 
     def load_state_dict(self, state_dict) -> None:
-        super().load_state_dict(state_dict)
-        # torchrl's restore forgets the step last triggered. Nothing is in flight after a restore, so it is
-        # the step last evaluated; left at None, a run resumed at its last step evaluated that step again.
-        self._last_triggered_frame = self._last_completed_frame
+        # Nothing is in flight after a restore, so the step last triggered is the step last evaluated;
+        # left at None, a run resumed at its last step evaluated that step again.
+        self.next_due = int(state_dict["next_due_frame"])
+        last = state_dict.get("last_completed_frame")
+        self.last_completed = self.last_triggered = None if last is None else int(last)
 
     def latest_score(self, step: int) -> float | None:
         """The score of the evaluation of step ``step``'s weights, if it has finished."""
@@ -202,11 +218,11 @@ class StepEvaluatorHook(EvaluatorHook):
         return next(rows[-1][k] for k in ("success", "normalized_score", "return") if k in rows[-1])
 
     def register(self, trainer, name: str = "evaluator_hook") -> None:
-        self._trainer = trainer
+        self.trainer = trainer
         trainer.register_module(name, self)
-        trainer.register_op("setup", self._setup)
-        trainer.register_op("post_optim", self._schedule)
-        trainer.register_op("shutdown", self._shutdown)
+        trainer.register_op("setup", self.setup)
+        trainer.register_op("post_optim", self.schedule)
+        trainer.register_op("shutdown", self.shutdown)
 
 
 __all__ = [

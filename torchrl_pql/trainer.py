@@ -80,9 +80,13 @@ def build_optimizer(cfg: PQLConfig, loss: PQLLoss) -> torch.optim.Optimizer:
 
 class PQLTrainer(OfflineToOnlineTrainer):
     """torchrl's ``OfflineToOnlineTrainer`` whose optimization step is one
-    :func:`~torchrl_pql.update.make_update` call (:class:`~torchrl_pql.hooks.UpdateStepper`).
+    :func:`~torchrl_pql.update.make_update` call (:class:`~torchrl_pql.hooks.UpdateStepper`),
+    with PQL's log rows (``train_log``), step-scheduled evaluation (``evaluation``), the
+    penalty's warm-up following the step, and the compiled update built before the first step.
 
-    Three gaps of torchrl 0.15, each closed here in one place:
+    Every other argument is ``OfflineToOnlineTrainer``'s. Checkpoints carry the step and, when
+    that step was evaluated, its score (``eval_score``, for ``BestCheckpointRotation``'s
+    ``keep_best``). Four gaps of torchrl 0.15, each closed here in one place:
 
     - ``OfflineToOnlineTrainer`` takes no ``optimization_stepper`` argument (its base ``Trainer``
       does): the stepper is set after construction (upstream: pass it through);
@@ -90,15 +94,51 @@ class PQLTrainer(OfflineToOnlineTrainer):
       that updates the targets itself to say so: the trainer holds a :class:`TargetUpdatedInStep`
       (upstream: let a stepper declare that it updates the targets);
     - a checkpoint is written only after the stepper has read the device's record of non-finite
-      steps (:meth:`save_trainer`; upstream: a ``pre_save`` hook stage).
+      steps (:meth:`save_trainer`; upstream: a ``pre_save`` hook stage);
+    - ``request_stop`` keeps its reason private: :attr:`stop_reason` is it, ``None`` while
+      training goes on (upstream: a public ``stop_reason``).
     """
 
-    def __init__(self, *, update: Update, check_every: int, **kwargs) -> None:
+    def __init__(self, *, update: Update, train_log: TrainLog, evaluation: StepEvaluatorHook | None = None,
+                 compile_warm_up: bool = False, log=print, **kwargs) -> None:
         target = kwargs.pop("target_net_updater")
-        super().__init__(target_net_updater=TargetUpdatedInStep(target), **kwargs)
+        super().__init__(target_net_updater=TargetUpdatedInStep(target), checkpoint_metadata=PQLTrainer.step_and_score,
+                         **kwargs)
+        self.stop_reason: str | None = None
+        self.train_log, self.evaluation = train_log, evaluation
         total = kwargs.get("offline_steps", 0) + kwargs.get("total_frames", 0)
-        self.optimization_stepper = UpdateStepper(update, check_every=check_every, last_step=total)
+        self.optimization_stepper = UpdateStepper(update, check_every=train_log.interval, last_step=total)
         self.optimization_stepper.register(self)
+        train_log.register(self)
+        if evaluation is not None:
+            evaluation.register(self)
+        regularizer = getattr(self.loss_module, "jacobian_regularizer", None)
+        if regularizer is not None and regularizer.warmup_steps:  # lambda follows the step, also after a resume
+            self.register_op("setup", lambda: regularizer.set_progress(self.completed_steps))
+            self.register_op("post_optim", lambda: regularizer.set_progress(self.completed_steps))
+        if compile_warm_up:
+            self.register_op("setup", lambda: self.warm_up(update, log))
+
+    def request_stop(self, reason: str | None = None) -> None:
+        super().request_stop(reason)
+        self.stop_reason = reason or "stop requested"
+
+    def step_and_score(self) -> dict:
+        """The checkpoint's metadata: its step, and the step's evaluation score if it has one."""
+        step = self.completed_steps
+        score = self.evaluation.latest_score(step) if self.evaluation is not None else None
+        return {"step": step, **({"eval_score": score} if score is not None else {})}
+
+    def warm_up(self, update: Update, log=print) -> None:
+        """Compiles the update on one batch before training, leaving no trace (:meth:`Update.warm_up`);
+        if inductor cannot build (e.g. no C++ compiler), training goes on eagerly."""
+        device = torch.device(self.device or "cpu")
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # the sampler draws on the device
+            batch = self.replay_buffer.sample(self.batch_size).to(device)
+        reason = update.warm_up(batch)  # restores the step count UpdateStepper's setup set
+        if reason is not None:
+            log(f"warning: torch.compile failed ({reason}); training eagerly "
+                "(trainer.compile=false, or --no-compile, skips compiling)")
 
     def save_trainer(self, force_save: bool = False) -> None:
         # torchrl calls this only when a checkpoint is due (at the interval, on a signal, at the end)
@@ -193,9 +233,22 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
     target_updater = SoftUpdate(loss, tau=cfg.trainer.tau)
     update = make_update(loss, optimizer, target_updater, compile=cfg.trainer.compile, mode=cfg.trainer.compile_mode,
                          cudagraphs=cfg.trainer.cudagraphs, scope=cfg.trainer.compile_scope)
-    trainer = PQLTrainer(
+    total = cfg.trainer.steps + online
+    train_log = TrainLog(interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
+    evaluation = None
+    if cfg.eval.episodes:
+        evaluator = make_evaluator(dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed)
+        evaluation = StepEvaluatorHook(
+            evaluator, every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
+            synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
+        )
+    # The checkpoint's "replay_buffer" is the online transitions only (OfflineOnlineReplayBuffer.state_dict).
+    return PQLTrainer(
         update=update,
-        check_every=cfg.logger.interval,
+        train_log=train_log,
+        evaluation=evaluation,
+        compile_warm_up=cfg.trainer.compile,
+        log=log,
         loss_module=loss,
         optimizer=optimizer,
         replay_buffer=make_replay_buffer(dataset, online_capacity=online, balanced=cfg.data.balanced_sampling,
@@ -215,47 +268,8 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
         logger=logger,
         checkpoint=VerifiedCheckpoint(),
         checkpoint_rotation=rotation,
-        checkpoint_metadata=lambda t: _checkpoint_metadata(t, evaluation),
         auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
     )
-    total = cfg.trainer.steps + online
-    train_log = TrainLog(trainer, interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
-    train_log.register(trainer)
-    evaluation = None
-    if cfg.eval.episodes:
-        evaluator = make_evaluator(dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed)
-        evaluation = StepEvaluatorHook(
-            evaluator, every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
-            synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
-        )
-        evaluation.register(trainer)
-    regularizer = loss.jacobian_regularizer
-    if regularizer is not None and regularizer.warmup_steps:  # lambda follows the step, also after a resume
-        trainer.register_op("setup", lambda: regularizer.set_progress(trainer.completed_steps))
-        trainer.register_op("post_optim", lambda: regularizer.set_progress(trainer.completed_steps))
-    if cfg.trainer.compile:
-        trainer.register_op("setup", lambda: _warm_up_compiled(trainer, update, log))
-    # The checkpoint's "replay_buffer" is the online transitions only (OfflineOnlineReplayBuffer.state_dict).
-    trainer.train_log, trainer.evaluation, trainer.rotation = train_log, evaluation, rotation
-    return trainer
-
-
-def _checkpoint_metadata(trainer, evaluation) -> dict:
-    step = trainer.completed_steps
-    score = evaluation.latest_score(step) if evaluation is not None else None
-    return {"step": step, **({"eval_score": score} if score is not None else {})}
-
-
-def _warm_up_compiled(trainer: PQLTrainer, update: Update, log) -> None:
-    """Compiles the update on one batch before training, leaving no trace (:meth:`Update.warm_up`);
-    if inductor cannot build (e.g. no C++ compiler), training goes on eagerly."""
-    device = torch.device(trainer.device or "cpu")
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):  # the sampler draws on the device
-        batch = trainer.replay_buffer.sample(trainer.batch_size).to(device)
-    reason = update.warm_up(batch)  # restores the step count UpdateStepper.setup set
-    if reason is not None:
-        log(f"warning: torch.compile failed ({reason}); training eagerly "
-            "(trainer.compile=false, or --no-compile, skips compiling)")
 
 
 def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:
@@ -310,7 +324,7 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
     random.seed(cfg.trainer.seed)
     trainer = make_trainer(cfg, dataset, log=log)
     if resume:
-        path = restore_latest(trainer.checkpoint, trainer.rotation, log=log)
+        path = restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=log)
         log(f"resumed {run_dir} at step {trainer.completed_steps} ({path.name})" if path else f"no checkpoint in {run_dir}; starting from step 0")
     (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     with trainer.stop_on_signal() as stop:
@@ -318,7 +332,7 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
     history = trainer.train_log.history
     metrics = {"config": to_dict(cfg), "dataset": dataset.name, **history}
     if stop.requested:
-        raise Interrupted(f"{stop.signal_name} at step {trainer.completed_steps}; checkpoint {trainer.rotation.latest()}")
+        raise Interrupted(f"{stop.signal_name} at step {trainer.completed_steps}; checkpoint {trainer.checkpoint_rotation.latest()}")
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
