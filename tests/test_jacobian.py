@@ -28,7 +28,7 @@ def per_sample_jacobian(net_fn, x):
 def assert_unbiased(reg, fn, x, exact, draws=2000):
     """Mean of many independent estimates within 5 standard errors of the exact value."""
     # Row b of repeat k is an independent estimate for sample b: one batched call.
-    samples = reg.penalty_per_sample(fn, x.repeat(draws, 1)).detach().view(draws, -1)
+    samples = reg(fn, x.repeat(draws, 1)).detach().view(draws, -1)
     z = (samples.mean(0) - exact) / (samples.std(0) / draws**0.5 + 1e-12)
     assert (z.abs() < 5).all(), z
 
@@ -42,8 +42,8 @@ def naive_square(fn, x, probe):
 def test_exact_matches_autograd_jacobian():
     _, fn, x = random_field()
     jac = per_sample_jacobian(fn, x)
-    fro = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
-    div = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x)
+    fro = JacobianRegularizer(estimator="exact")(fn, x)
+    div = JacobianRegularizer(estimator="exact", penalty="divergence")(fn, x)
     torch.testing.assert_close(fro, jac.square().sum((-1, -2)))
     torch.testing.assert_close(div, jac.diagonal(dim1=-2, dim2=-1).sum(-1).square())
 
@@ -51,9 +51,9 @@ def test_exact_matches_autograd_jacobian():
 @pytest.mark.parametrize("probe", ["gaussian", "rademacher"])
 def test_hutchinson_frobenius_is_unbiased(probe):
     _, fn, x = random_field()
-    exact = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x).detach()
+    exact = JacobianRegularizer(estimator="exact")(fn, x).detach()
     torch.manual_seed(1)
-    est = JacobianRegularizer(num_probes=4000, probe=probe).penalty_per_sample(fn, x).detach()
+    est = JacobianRegularizer(num_probes=4000, probe=probe)(fn, x).detach()
     torch.testing.assert_close(est, exact, rtol=0.08, atol=1e-4)
     # A single probe is noisy per sample but unbiased on average over many draws.
     torch.manual_seed(2)
@@ -63,7 +63,7 @@ def test_hutchinson_frobenius_is_unbiased(probe):
 @pytest.mark.parametrize("probe", ["gaussian", "rademacher"])
 def test_hutchinson_divergence_is_unbiased(probe):
     _, fn, x = random_field()
-    exact = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x).detach()
+    exact = JacobianRegularizer(estimator="exact", penalty="divergence")(fn, x).detach()
     torch.manual_seed(3)
     assert_unbiased(JacobianRegularizer(num_probes=2, probe=probe, penalty="divergence"), fn, x, exact)
     # The naive single-probe square (z^T J z)^2 is biased upwards; the test detects it.
@@ -91,9 +91,9 @@ def test_linear_field_has_known_norm():
     a = torch.randn(d, d)
     fn = lambda x: x @ a.T  # noqa: E731
     x = torch.randn(5, d)
-    fro = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    fro = JacobianRegularizer(estimator="exact")(fn, x)
     torch.testing.assert_close(fro, a.square().sum().expand(5))
-    div = JacobianRegularizer(estimator="exact", penalty="divergence").penalty_per_sample(fn, x)
+    div = JacobianRegularizer(estimator="exact", penalty="divergence")(fn, x)
     torch.testing.assert_close(div, a.trace().square().expand(5))
 
 
@@ -122,9 +122,9 @@ def test_invalid_parameters(kwargs, match):
 
 def test_wrong_shapes_are_named():
     with pytest.raises(ValueError, match=r"\[B, d\]"):
-        JacobianRegularizer().penalty_per_sample(lambda x: x, torch.randn(3))
+        JacobianRegularizer()(lambda x: x, torch.randn(3))
     with pytest.raises(ValueError, match="fn must map"):
-        JacobianRegularizer().penalty_per_sample(lambda x: x[:, :1], torch.randn(3, 2))
+        JacobianRegularizer()(lambda x: x[:, :1], torch.randn(3, 2))
 
 
 def test_spread_keeps_mean_and_sum():
@@ -185,7 +185,7 @@ def test_fn_jvp_method_is_used_and_none_falls_back():
             return None  # declines: torch.func.jvp is used
 
     reg = JacobianRegularizer(estimator="exact")
-    torch.testing.assert_close(reg.penalty_per_sample(Field(), x), reg.penalty_per_sample(fn, x))
+    torch.testing.assert_close(reg(Field(), x), reg(fn, x))
     assert calls == [(4, 8, 4)]
 
 
@@ -248,7 +248,7 @@ def test_endpoint_exact_matches_autograd_jacobian():
     _, fn, x = random_field()
     t = torch.linspace(0.05, 0.95, x.shape[0])
     expected = endpoint_jacobian(fn, x, t).square().sum((-1, -2))
-    got = JacobianRegularizer(estimator="exact", target="endpoint").penalty_per_sample(fn, x, t)
+    got = JacobianRegularizer(estimator="exact", target="endpoint")(fn, x, t)
     torch.testing.assert_close(got, expected)
     # The (1 - t) factor matters: without it (or at t = 0 for every row) the value differs.
     no_factor = (torch.eye(x.shape[-1]) + per_sample_jacobian(fn, x)).square().sum((-1, -2))
@@ -259,11 +259,11 @@ def test_endpoint_exact_matches_autograd_jacobian():
 def test_endpoint_hutchinson_is_unbiased(probe):
     _, fn, x = random_field()
     t = torch.linspace(0.05, 0.95, x.shape[0])
-    exact = JacobianRegularizer(estimator="exact", target="endpoint").penalty_per_sample(fn, x, t).detach()
+    exact = JacobianRegularizer(estimator="exact", target="endpoint")(fn, x, t).detach()
     torch.manual_seed(4)
     reg = JacobianRegularizer(num_probes=1, probe=probe, target="endpoint")
     draws = 2000
-    samples = reg.penalty_per_sample(fn, x.repeat(draws, 1), t.repeat(draws)).detach().view(draws, -1)
+    samples = reg(fn, x.repeat(draws, 1), t.repeat(draws)).detach().view(draws, -1)
     z = (samples.mean(0) - exact) / (samples.std(0) / draws**0.5 + 1e-12)
     assert (z.abs() < 5).all(), z
 
@@ -276,20 +276,20 @@ def test_endpoint_penalty_is_zero_for_the_ideal_flow(estimator):
     t = torch.linspace(0.1, 0.9, rows)
     fn = lambda a: (c - a) / (1 - t).unsqueeze(-1)  # noqa: E731
     x = torch.randn(rows, d)
-    penalty = JacobianRegularizer(estimator=estimator, target="endpoint").penalty_per_sample(fn, x, t)
+    penalty = JacobianRegularizer(estimator=estimator, target="endpoint")(fn, x, t)
     torch.testing.assert_close(penalty, torch.zeros(rows), atol=1e-10, rtol=0)
     # The velocity penalty of the same flow is d / (1 - t)^2: largest near t = 1.
-    velocity = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
+    velocity = JacobianRegularizer(estimator="exact")(fn, x)
     torch.testing.assert_close(velocity, d / (1 - t) ** 2)
 
 
 def test_time_power_weights_each_sample_by_one_minus_t():
     _, fn, x = random_field()
     t = torch.linspace(0.05, 0.95, x.shape[0])
-    plain = JacobianRegularizer(estimator="exact").penalty_per_sample(fn, x)
-    weighted = JacobianRegularizer(estimator="exact", time_power=2).penalty_per_sample(fn, x, t)
+    plain = JacobianRegularizer(estimator="exact")(fn, x)
+    weighted = JacobianRegularizer(estimator="exact", time_power=2)(fn, x, t)
     torch.testing.assert_close(weighted, (1 - t) ** 2 * plain)
-    both = JacobianRegularizer(estimator="exact", target="endpoint", time_power=1).penalty_per_sample(fn, x, t)
+    both = JacobianRegularizer(estimator="exact", target="endpoint", time_power=1)(fn, x, t)
     torch.testing.assert_close(both, (1 - t) * endpoint_jacobian(fn, x, t).square().sum((-1, -2)))
 
 
@@ -297,7 +297,7 @@ def test_a_time_dependent_penalty_without_the_time_is_named():
     _, fn, x = random_field()
     for reg in (JacobianRegularizer(target="endpoint"), JacobianRegularizer(time_power=2)):
         with pytest.raises(ValueError, match="needs the time of each of the 8 rows"):
-            reg.penalty_per_sample(fn, x)
+            reg(fn, x)
 
 
 @pytest.mark.parametrize(

@@ -198,12 +198,12 @@ def test_a_minari_datasets_recovered_environment_acts_in_its_own_bounds(tmp_path
 
     from helpers import create_minari_dataset
     from torchrl_pql.data.datasets import load_minari
-    from torchrl_pql.online import make_online_env
+    from torchrl_pql.evaluate import make_torchrl_env
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))  # create_minari_dataset sets it too
     create_minari_dataset(tmp_path / "datasets", "pqltest/pendulum/online-v0", episodes=2, steps=30)
     pendulum = load_minari("pqltest/pendulum/online-v0", root=tmp_path / "torchrl", download=False)  # actions in [-2, 2]
-    env = make_online_env(pendulum, seed=0)
+    env, _ = make_torchrl_env(pendulum, seed=0)  # the online collector's environment
     td = env.reset()
     cos, sin, speed = td["observation"].tolist()
     td["action"] = torch.ones(1)  # the policy's +1 is Pendulum's +2 torque (torchrl's ActionScaling)

@@ -83,7 +83,7 @@ class JacobianRegularizer(nn.Module):
             which vanishes where the flow must contract. Defaults to 0 (no
             weight, the paper's).
 
-    The velocity function handed to :meth:`penalty_per_sample` must act on each
+    The velocity function handed to the regularizer (``regularizer(fn, x, t)``) must act on each
     row of its batch independently (no batch norm), as an MLP does. If it has a
     method ``jvp(x, tangents)`` returning ``(fn(x), J tangents)`` (or ``None``
     where it cannot), that is used instead of :func:`torch.func.jvp`: PQLLoss
@@ -224,7 +224,7 @@ class JacobianRegularizer(nn.Module):
             penalty = penalty * remaining.pow(self.time_power)
         return value, penalty
 
-    def penalty_per_sample(
+    def forward(
         self, fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, time: torch.Tensor | None = None
     ) -> torch.Tensor:
         """Per-sample estimate ``[B]`` of the penalty (see :meth:`value_and_penalty`)."""

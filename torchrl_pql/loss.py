@@ -116,8 +116,6 @@ class PQLLoss(FQLLoss):
         )
         self.time_sampler = time_sampler
         self.jacobian_regularizer = jacobian_regularizer
-        self._flow_outputs: dict = {}  # flow_loss's diagnostics (and, in forward, the penalty) for forward
-        self._in_forward = False
         self.action_dim = _last_module(flow_policy).module.action_dim
         self.out_keys = [
             "loss_flow",
@@ -193,10 +191,13 @@ class PQLLoss(FQLLoss):
         """The Beta-weighted flow loss (eq. 11), ``E_t[w_t mean_d (u(s, a_t, t) - (a - x0))^2]``.
 
         Returns the reduced loss, as :meth:`FQLLoss.flow_loss` does (without a time
-        sampler it *is* FQL's: uniform t, no weight). Called by :meth:`forward`, it also
-        takes the penalty: at the same ``a_t`` in the same pass (``time="shared"``), or
-        by :meth:`pde_loss` right after its own draws.
-        """
+        sampler it *is* FQL's: uniform t, no weight)."""
+        return self.flow_terms(tensordict)[0]
+
+    def flow_terms(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``(loss_flow, metadata)``: :meth:`flow_loss` and its detached ``time_weight``; with
+        ``time="shared"`` also the penalty at the same ``a_t``, from the same pass (``loss_pde``,
+        ``jacobian_norm_sq``)."""
         action = tensordict.get(self.tensor_keys.action)
         interpolant, noise, time, weight = self._interpolant(action, beta_time=True)
         regularizer = self.jacobian_regularizer
@@ -216,13 +217,7 @@ class PQLLoss(FQLLoss):
             metadata["time_weight"] = weight.detach().mean()
         if fused:
             metadata.update(self._pde_terms(penalty, tensordict, action))
-        elif regularizer is not None and self._in_forward:
-            # In forward the uniform-time penalty draws right after the flow term, as it always
-            # has: seeded runs keep their numbers.
-            loss_pde, pde_metadata = self.pde_loss(tensordict)
-            metadata.update(loss_pde=loss_pde, **pde_metadata)
-        self._flow_outputs = metadata  # read by forward: FQLLoss.forward keeps only the loss
-        return self.reduce_loss(error, tensordict)
+        return self.reduce_loss(error, tensordict), metadata
 
     def pde_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The paper's L_PDE, ``lambda E||d u(s, a_t, t) / d a_t||_F^2`` (eq. 7, Hutchinson eq. 9).
@@ -243,7 +238,7 @@ class PQLLoss(FQLLoss):
         point, _, time, _ = self._interpolant(sub_action, beta_time=regularizer.time == "shared")
         sub_td = self._flow_td(tensordict, time, rows=used)
         with self.flow_policy_params.to_module(self.flow_policy):
-            penalty = regularizer.penalty_per_sample(self._velocity_fn(sub_td, sub_action.shape), point, time)
+            penalty = regularizer(self._velocity_fn(sub_td, sub_action.shape), point, time)
         metadata = self._pde_terms(regularizer.spread(penalty, rows), tensordict, action)
         return metadata.pop("loss_pde"), metadata
 
@@ -268,15 +263,20 @@ class PQLLoss(FQLLoss):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """FQLLoss's outputs (with this flow loss) plus ``loss_pde`` and the diagnostics."""
+        """:meth:`FQLLoss.forward` with this flow loss, plus ``loss_pde`` and the diagnostics."""
         self._check_input(tensordict)
-        self._in_forward = True
-        try:
-            result = super().forward(tensordict)
-        finally:
-            self._in_forward = False
-        extra, self._flow_outputs = self._flow_outputs, {}
-        return result.update(extra)
+        loss_flow, flow_metadata = self.flow_terms(tensordict)
+        if self.jacobian_regularizer is not None and "loss_pde" not in flow_metadata:
+            loss_pde, pde_metadata = self.pde_loss(tensordict)  # its draws right after the flow term's, as always
+            flow_metadata.update(loss_pde=loss_pde, **pde_metadata)
+        loss_actor, actor_metadata = self.actor_loss(tensordict)
+        loss_qvalue, critic_metadata = self.qvalue_loss(tensordict)
+        tensordict.set(self.tensor_keys.priority, critic_metadata.pop("td_error"))
+        result = TensorDict({"loss_flow": loss_flow, "loss_actor": loss_actor, "loss_qvalue": loss_qvalue,
+                             **actor_metadata, **critic_metadata, **flow_metadata})
+        self._clear_weakrefs(tensordict, result, "flow_policy_params", "actor_network_params",
+                             "qvalue_network_params", "target_qvalue_network_params")
+        return result
 
 
 class _VelocityField:

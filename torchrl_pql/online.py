@@ -24,7 +24,6 @@ from tensordict import TensorDict, is_tensor_collection
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import RandomSampler
-from torchrl.envs.transforms import ActionScaling, Compose
 
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_torchrl_env
@@ -135,17 +134,6 @@ def make_replay_buffer(dataset: OfflineDataset, *, online_capacity: int, balance
     return UniformOfflineOnlineReplayBuffer(offline, online_storage=online)
 
 
-def make_online_env(dataset: OfflineDataset, *, seed: int):
-    """The dataset's evaluation environment (:func:`~torchrl_pql.evaluate.make_torchrl_env`) with
-    torchrl's ``ActionScaling``: the policy acts in [-1, 1], the env steps in its own bounds, and
-    the transition keeps the [-1, 1] action the offline data has."""
-    env, _ = make_torchrl_env(dataset, seed=seed)
-    transforms = env.transform if isinstance(env.transform, Compose) else [env.transform]
-    if not any(isinstance(t, ActionScaling) for t in transforms):
-        env.append_transform(ActionScaling())
-    return env
-
-
 def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.device = "cpu"):
     """A factory of the online collector, one frame per batch, for ``OfflineToOnlineTrainer``
     (which calls it when the online phase starts, or when a checkpoint taken during it is
@@ -161,7 +149,7 @@ def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.de
     def make() -> Collector:
         seed = int(torch.randint(2**31 - 1, ()).item())
         return Collector(
-            lambda: make_online_env(dataset, seed=seed),
+            lambda: make_torchrl_env(dataset, seed=seed)[0],  # acts in [-1, 1], steps in the env's bounds
             policy,
             frames_per_batch=1,
             total_frames=-1,  # the trainer stops at trainer.online_steps frames
@@ -174,4 +162,4 @@ def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.de
     return make
 
 
-__all__ = ["Gather", "OfflineOnlineReplayBuffer", "UniformOfflineOnlineReplayBuffer", "make_replay_buffer", "make_online_env", "collector_factory"]
+__all__ = ["Gather", "OfflineOnlineReplayBuffer", "UniformOfflineOnlineReplayBuffer", "make_replay_buffer", "collector_factory"]

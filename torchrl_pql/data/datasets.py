@@ -133,11 +133,6 @@ def normalize_actions(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> 
     return 2 * (action - low) / (high - low) - 1
 
 
-def denormalize_actions(action, low, high):
-    """Maps policy actions from [-1, 1] back to ``[low, high]``."""
-    return low + (action + 1) * (high - low) / 2
-
-
 def validate_transitions(arrays: dict[str, np.ndarray], where: str) -> None:
     """Stops on empty data, mismatched lengths and non-finite values, naming key and rows."""
     lengths = {key: len(value) for key, value in arrays.items()}
