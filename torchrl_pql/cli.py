@@ -180,16 +180,16 @@ def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, 
 
 def cmd_train(args, overrides: list[str]) -> int:
     from torchrl_pql.report import plot_curves, summary_table
-    from torchrl_pql.trainer import configure, train
+    from torchrl_pql.trainer import configure_and_load, train
 
     explicit = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
-    requested = apply(apply(PQLConfig(), explicit), overrides)  # what the user asked for, before presets
+    requested = apply(PQLConfig(), explicit, overrides)  # what the user asked for, before presets
     data_dir = _data_dir(requested.data.data_dir)
     spec = args.dataset or requested.data.dataset
     if spec is None:  # the embedded default: its data, then its settings under the user's
         spec = str(generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0))
         explicit = {**EMBEDDED_DEFAULT, **explicit}
-    cfg, dataset = configure(spec, overrides, explicit, preset=not args.no_preset, data_dir=data_dir)
+    cfg, dataset = configure_and_load(spec, overrides, explicit, preset=not args.no_preset, data_dir=data_dir)
     print(dataset.summary(), flush=True)
     cfg.trainer.run_dir = _resolve_run_dir(cfg, dataset.name, data_dir, args.resume)
     print(f"run directory {cfg.trainer.run_dir}", flush=True)

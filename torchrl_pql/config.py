@@ -20,6 +20,7 @@ overrides, as data.
 from __future__ import annotations
 
 import dataclasses
+import operator
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -37,6 +38,9 @@ COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-
 LOGGERS = ("csv", "wandb", "tensorboard", "none")
 OPTIMIZERS = ("adam", "adamw")
 EVAL_MODES = ("sync", "async")
+
+
+MODULES = ("flow_policy", "actor_network", "qvalue_network")  # PQLLossConfig's fields given at build time
 
 
 def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = (), free_on_resume: bool = False):
@@ -189,7 +193,7 @@ class PQLConfig:
 def leaves(cls=PQLConfig, prefix: str = ""):
     """``(dotted path, dataclasses.Field)`` of every user-settable field, in declaration order."""
     for f in dataclasses.fields(cls):
-        if f.name.startswith("_") or f.name in ("flow_policy", "actor_network", "qvalue_network", "reduction"):
+        if f.name.startswith("_") or f.name in MODULES or f.name == "reduction":
             continue  # Hydra internals, modules passed at build time, and reduction (the trainer needs "mean")
         if dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None):
             yield from leaves(f.default_factory, prefix + f.name + ".")
@@ -197,26 +201,25 @@ def leaves(cls=PQLConfig, prefix: str = ""):
             yield prefix + f.name, f
 
 
-def apply(cfg: PQLConfig, overrides: dict[str, Any] | list[str]) -> PQLConfig:
-    """``cfg`` with dotted-path overrides (a dict, or Hydra-style ``key=value`` strings), type-checked."""
+def apply(cfg: PQLConfig, *changes: dict[str, Any] | list[str]) -> PQLConfig:
+    """``cfg`` with each of ``changes`` in turn (a dict of dotted paths, or Hydra-style ``key=value``
+    strings), in one OmegaConf merge, type-checked and validated."""
     from omegaconf.errors import OmegaConfBaseException
 
-    if isinstance(overrides, dict):
-        overrides = [f"{k}={_dotlist_value(v)}" for k, v in overrides.items()]
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(cfg), OmegaConf.from_dotlist(list(overrides)))
+        merged = OmegaConf.structured(cfg)
+        for change in changes:
+            if isinstance(change, dict):
+                for key, value in change.items():
+                    OmegaConf.update(merged, key, value, merge=False)
+            else:
+                merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(change)))
         result = OmegaConf.to_object(merged)
     except OmegaConfBaseException as err:
         key = getattr(err, "full_key", None)
         raise ValueError(f"config: {key + ': ' if key else ''}{str(err).splitlines()[0]}") from None
     validate(result)
     return result
-
-
-def _dotlist_value(value) -> str:
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(map(str, value)) + "]"
-    return "null" if value is None else str(value)
 
 
 def validate(cfg: PQLConfig) -> None:
@@ -271,9 +274,8 @@ def _check_arguments(cls, section: str, kwargs: dict) -> None:
 
 
 def get(cfg, path: str):
-    for part in path.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
+    """The value at a dotted path (``loss.jacobian_regularizer.weight``)."""
+    return operator.attrgetter(path)(cfg)
 
 
 def to_dict(cfg: PQLConfig) -> dict:
@@ -321,12 +323,6 @@ def make_pql_loss(
     )
     loss.make_value_estimator(gamma=gamma)
     return loss
-
-
-def loss_kwargs(cfg: PQLLossConfig) -> dict:
-    """The keyword arguments :func:`make_pql_loss` takes from a loss config (networks aside)."""
-    skip = ("flow_policy", "actor_network", "qvalue_network")
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if not f.name.startswith("_") and f.name not in skip}
 
 
 ConfigStore.instance().store(group="loss", name="pql", node=PQLLossConfig)

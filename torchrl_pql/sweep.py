@@ -152,7 +152,7 @@ def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
     writes its compact result; a run whose result exists is not touched."""
     from torchrl_pql.config import to_dict
-    from torchrl_pql.trainer import configure, evaluate_run, train
+    from torchrl_pql.trainer import configure_and_load, evaluate_run, train
 
     result_file = sweep.result_file(run)
     if sweep.result(run) is not None:
@@ -161,7 +161,7 @@ def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     variant, overrides = parse_variant(run.spec)
     run_dir = sweep.run_dir(run)
     fixed = [f"loss.variant={variant}", f"trainer.seed={run.seed}", f"trainer.run_dir={run_dir}", "logger.progress=false"]
-    cfg, dataset = configure(run.dataset, [*sweep.base, *overrides, *fixed], data_dir=sweep.data_dir)
+    cfg, dataset = configure_and_load(run.dataset, [*sweep.base, *overrides, *fixed], data_dir=sweep.data_dir)
     metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").exists() else None
     if metrics is None or settings(_overrides(metrics["config"])) != settings(_overrides(to_dict(cfg))):
         # not trained, or trained with other settings: a resume continues it (a longer budget) or

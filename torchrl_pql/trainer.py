@@ -28,7 +28,7 @@ from torchrl_pql.checkpoints import (
     restore_latest,
     verify,
 )
-from torchrl_pql.config import PQLConfig, loss_kwargs, make_pql_loss, to_dict, validate
+from torchrl_pql.config import PQLConfig, to_dict, validate
 from torchrl_pql.data.datasets import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
 from torchrl_pql.hooks import Interrupted, NonFiniteError, StepEvaluatorHook, TrainLog, UpdateStepper
@@ -66,7 +66,10 @@ def build_loss(cfg: PQLConfig, dataset: OfflineDataset) -> PQLLoss:
         device=cfg.trainer.device,
         **dataclasses.asdict(cfg.networks),
     )
-    return make_pql_loss(flow_policy=flow, actor_network=actor, qvalue_network=critics, **loss_kwargs(cfg.loss))
+    from hydra.utils import instantiate
+
+    # the loss config's own target (config.make_pql_loss), as a Hydra application builds it
+    return instantiate(cfg.loss, flow_policy=flow, actor_network=actor, qvalue_network=critics)
 
 
 def build_optimizer(cfg: PQLConfig, loss: PQLLoss) -> torch.optim.Optimizer:
@@ -183,10 +186,10 @@ def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
 
     if cfg.logger.backend == "wandb":
         # Offline unless the user asks for WANDB_MODE=online: runs without a network; sync later.
-        # wandb reads WANDB_MODE (torchrl's offline flag sets "dryrun", which recent wandb does not
-        # take for offline without an API key); train() restores the caller's value after the run.
-        offline = os.environ.setdefault("WANDB_MODE", "offline") == "offline"
-        return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name, project="torchrl_pql", offline=offline)
+        # wandb.init's own mode, through torchrl's kwargs: torchrl's offline flag sets WANDB_MODE=dryrun
+        # in the process environment, which recent wandb does not take for offline without an API key.
+        return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,
+                          wandb_kwargs={"project": "torchrl_pql", "mode": os.environ.get("WANDB_MODE", "offline")})
     if cfg.logger.backend == "tensorboard":
         return get_logger("tensorboard", logger_name=str(run_dir), experiment_name=run_dir.name)
     return get_logger("csv", logger_name=str(run_dir), experiment_name="logs")
@@ -280,8 +283,6 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and
     :class:`NonFiniteError` (no checkpoint after the fault) on a NaN or inf.
     """
-    import os
-
     validate(cfg)
     run_dir = _run_dir(cfg)
     with hold(run_dir):  # one process per run directory; nothing in it is written before the checks
@@ -291,7 +292,7 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
         elif (existing := BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=1).latest()) is not None:
             raise RunExists(f"run directory {run_dir} holds a run ({existing.name}): continue it with --resume, "
                             "or train in another --run-dir")
-        threads, flushing, wandb_mode = torch.get_num_threads(), denormals_flushed(), os.environ.get("WANDB_MODE")
+        threads, flushing = torch.get_num_threads(), denormals_flushed()
         if cfg.trainer.threads:
             torch.set_num_threads(cfg.trainer.threads)
         if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
@@ -303,10 +304,6 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
             torch.set_num_threads(threads)
             if cfg.trainer.flush_denormal and not flushing:
                 torch.set_flush_denormal(False)  # this thread's setting
-            if wandb_mode is None:  # torchrl's offline WandbLogger sets it
-                os.environ.pop("WANDB_MODE", None)
-            else:
-                os.environ["WANDB_MODE"] = wandb_mode
 
 
 def denormals_flushed() -> bool:
@@ -342,20 +339,21 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
 # ----------------------------------------------------------------------------- runs by name
 
 
-def configure(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True,
-              data_dir=None) -> tuple[PQLConfig, OfflineDataset]:
-    """A run's configuration as ``torchrl-pql train`` builds it, and its loaded dataset.
+def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True,
+                       data_dir=None) -> tuple[PQLConfig, OfflineDataset]:
+    """A run's configuration as ``torchrl-pql train`` builds it, and its dataset, loaded.
 
     In order: the config's defaults, the dataset's per-task preset
     (``torchrl_pql.presets``, unless ``preset=False``), ``values`` (dotted keys) and
-    ``overrides`` (``"key=value"`` strings), so what the caller names wins.
+    ``overrides`` (``"key=value"`` strings), so what the caller names wins. The
+    settings are checked before the dataset is loaded.
     """
     from torchrl_pql.config import apply
     from torchrl_pql.data.datasets import default_data_dir, load_dataset
     from torchrl_pql.presets import task_preset
 
     values, overrides = dict(values or {}), list(overrides)
-    requested = apply(apply(PQLConfig(), values), overrides)  # before the preset: data_dir and task
+    requested = apply(PQLConfig(), values, overrides)  # before the preset: data_dir and task
     data_dir = pathlib.Path(data_dir or requested.data.data_dir or default_data_dir()).expanduser()
     if ":" not in dataset and pathlib.Path(dataset).expanduser().is_file():  # kept absolute: config.json reads from anywhere
         dataset = str(pathlib.Path(dataset).expanduser().resolve())
@@ -363,7 +361,7 @@ def configure(dataset: str, overrides=(), values: dict | None = None, *, preset:
     merged = {**(task_preset(loaded.name) if preset else {}), **values, "data.dataset": dataset}
     if requested.data.data_dir:
         merged["data.data_dir"] = str(data_dir.resolve())
-    return apply(apply(PQLConfig(), merged), overrides), loaded
+    return apply(PQLConfig(), merged, overrides), loaded
 
 
 def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:
@@ -406,4 +404,4 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
 
 
-__all__ = ["make_trainer", "train", "configure", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals"]
+__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals"]
