@@ -32,7 +32,7 @@ import pathlib
 import statistics
 import sys
 
-from torchrl_pql.data.datasets import default_data_dir
+from torchrl_pql.data import default_data_dir
 from torchrl_pql.study import collect_dir
 from torchrl_pql.sweep import Run
 

@@ -24,7 +24,7 @@ import pathlib
 import sys
 
 from torchrl_pql import study
-from torchrl_pql.data.datasets import default_data_dir
+from torchrl_pql.data import default_data_dir
 from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
 
 DEFAULT_DATASET = "ogbench:cube-single-play-singletask-task2-v0"

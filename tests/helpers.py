@@ -27,7 +27,7 @@ def synthetic_dataset(n=512, obs=OBS, act=ACT, seed=0, reward=None):
     """An OfflineDataset of random transitions with no environment (for training-loop tests)."""
     import numpy as np
 
-    from torchrl_pql.data.datasets import OfflineDataset
+    from torchrl_pql.data import OfflineDataset
 
     td = make_batch(batch=n, obs=obs, act=act, seed=seed)
     td["episode"] = torch.arange(n) // 64
@@ -39,7 +39,7 @@ def synthetic_dataset(n=512, obs=OBS, act=ACT, seed=0, reward=None):
 
     return OfflineDataset(
         name="synthetic", source="memory", data=td, make_env=no_env,
-        action_low=-np.ones(act), action_high=np.ones(act), kind="synthetic",
+        action_low=-np.ones(act), action_high=np.ones(act), hub="synthetic",
     )
 
 
@@ -113,7 +113,7 @@ def create_minari_env_dataset(datasets_path, dataset_id, env_id, *, episodes, st
     import gymnasium as gym
     import minari
 
-    from torchrl_pql.data.datasets import import_gymnasium_robotics
+    from torchrl_pql.data.minari import import_gymnasium_robotics
 
     import_gymnasium_robotics()  # registers Adroit, AntMaze and Kitchen
 

@@ -78,7 +78,7 @@ def test_torchrls_plain_checkpoint_reads_the_verified_ones(run_dir):
 
 @pytest.mark.parametrize("damage", ["truncated", "flipped byte", "missing"])
 def test_a_damaged_checkpoint_is_named_skipped_and_left_as_it_was(run_dir, damage, monkeypatch):
-    import torchrl_pql.data.datasets as datasets
+    import torchrl_pql.data as datasets
     from torchrl_pql.trainer import load_run
 
     monkeypatch.setattr(datasets, "load_dataset", lambda *args, **kwargs: synthetic_dataset())
@@ -110,7 +110,7 @@ def test_a_damaged_checkpoint_is_named_skipped_and_left_as_it_was(run_dir, damag
 
 
 def test_the_best_checkpoint_is_verified_too(run_dir, monkeypatch):
-    import torchrl_pql.data.datasets as datasets
+    import torchrl_pql.data as datasets
     from torchrl_pql.checkpoints import CheckpointDamaged
     from torchrl_pql.trainer import load_run
 

@@ -55,7 +55,7 @@ def test_ogbench_evaluation_env_has_the_specs_it_writes(data_dir, capsys):
     from torchrl.envs.utils import check_env_specs
 
     from torchrl_pql import make_pql_networks
-    from torchrl_pql.data.datasets import load_dataset
+    from torchrl_pql.data import load_dataset
     from torchrl_pql.evaluate import evaluate, make_torchrl_env
 
     data = load_dataset(str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), data_dir=data_dir)

@@ -4,13 +4,10 @@ import pytest
 import torch
 
 from helpers import create_minari_dataset
-from torchrl_pql.data.datasets import (
-    DatasetError,
-    load_dataset,
-    load_minari,
-    normalize_actions,
-    unflagged_ends,
-)
+from torchrl_pql.data import DatasetError, load_dataset
+from torchrl_pql.data.minari import load_minari
+from torchrl_pql.data.common import normalize_actions
+from torchrl_pql.data.d4rl import unflagged_ends
 from torchrl_pql.data.generate import generate_dataset
 
 
@@ -38,7 +35,7 @@ def test_generation_is_seeded_and_reproducible(ogbench_file, tmp_path):
 
 def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
     data = load_dataset(str(ogbench_file))
-    assert data.name == "ogbench:cube-single-play-singletask-task2-v0" and data.kind == "ogbench"
+    assert data.name == "ogbench:cube-single-play-singletask-task2-v0" and data.hub == "ogbench"
     td = data.data
     assert td.shape[0] == 2 * 1000  # OGBench drops each episode's last observation
     assert td["next", "reward"].dtype == torch.float32 and td["next", "reward"].shape == (2000, 1)
@@ -91,6 +88,9 @@ def test_ogbench_named_dataset_and_task(ogbench_file, tmp_path, no_network):
         load_dataset("ogbench:cube-single-play-v1", data_dir=tmp_path)
     with pytest.raises(DatasetError, match="unknown dataset"):
         load_dataset("hopper-medium", data_dir=tmp_path)
+    for spec in ("minari:mujoco/hopper/medium-v0", "d4rl:hopper-medium-v2"):  # before anything is read or fetched
+        with pytest.raises(DatasetError, match=f"{spec}: task 3 given, but only OGBench datasets have evaluation tasks"):
+            load_dataset(spec, data_dir=tmp_path, task=3)
 
 
 def test_action_mapping_both_ways():
@@ -204,7 +204,7 @@ def test_unknown_minari_id_is_named(minari_dataset, tmp_path):
 
 
 def test_data_dir_flag_and_environment_variable(monkeypatch, tmp_path):
-    from torchrl_pql.data.datasets import default_data_dir
+    from torchrl_pql.data import default_data_dir
 
     monkeypatch.setenv("TORCHRL_PQL_DATA", str(tmp_path / "pql"))
     assert default_data_dir() == tmp_path / "pql"
@@ -229,7 +229,7 @@ def test_data_dir_flag_and_environment_variable(monkeypatch, tmp_path):
     ],
 )
 def test_ogbench_names_resolve_like_ogbench(name, expected):
-    from torchrl_pql.data.datasets import parse_ogbench_name
+    from torchrl_pql.data.ogbench import parse_ogbench_name
 
     parsed = parse_ogbench_name(name)
     assert (parsed.dataset, parsed.env_id) == expected
@@ -245,7 +245,7 @@ def test_ogbench_names_resolve_like_ogbench(name, expected):
     ],
 )
 def test_bad_ogbench_names_are_one_line(name, match):
-    from torchrl_pql.data.datasets import parse_ogbench_name
+    from torchrl_pql.data.ogbench import parse_ogbench_name
 
     with pytest.raises(DatasetError, match=match) as info:
         parse_ogbench_name(name)
@@ -257,7 +257,7 @@ def test_default_tasks_are_ogbench_s():
     """Our table of default tasks agrees with OGBench's environments (reward_task_id=0)."""
     import ogbench
 
-    from torchrl_pql.data.datasets import DEFAULT_TASKS, OGBENCH_DATASETS
+    from torchrl_pql.data.ogbench import DEFAULT_TASKS, OGBENCH_DATASETS
 
     assert set(DEFAULT_TASKS) == set(OGBENCH_DATASETS)
     for env_name in ("antmaze-large", "humanoidmaze-medium", "antsoccer-arena", "cube-triple", "scene", "puzzle-3x3", "puzzle-4x5"):
@@ -404,7 +404,7 @@ def minari_families(minari_families_made, monkeypatch):
 
 @pytest.mark.parametrize("family", list(FAMILIES))
 def test_minari_family_round_trip(minari_families, family):
-    from torchrl_pql.data.datasets import observation_order
+    from torchrl_pql.data.minari import observation_order
     from torchrl_pql.evaluate import make_torchrl_env
 
     datasets, root = minari_families
@@ -498,7 +498,7 @@ def test_gymnasium_robotics_joint_types_are_compared_as_ints():
     import mujoco
     from gymnasium_robotics.utils import mujoco_utils
 
-    from torchrl_pql.data.datasets import import_gymnasium_robotics
+    from torchrl_pql.data.minari import import_gymnasium_robotics
 
     import_gymnasium_robotics()
     import_gymnasium_robotics()  # idempotent
@@ -570,7 +570,7 @@ def test_d4rl_by_name_reads_like_qlearning_dataset(d4rl_file, tmp_path, monkeypa
     assert torch.equal(td["next", "done"], td["next", "terminated"])
     episode = np.concatenate([[0], np.cumsum(file["terminals"] | file["timeouts"])[:-1]])
     np.testing.assert_array_equal(td["episode"].numpy(), episode[rows])
-    assert data.kind == "d4rl" and data.ref_scores == (-20.272305, 3234.3)
+    assert data.hub == "d4rl" and data.ref_scores == (-20.272305, 3234.3)
     assert scores({"eval/reward": 3234.3, "eval/episode_length": 1000.0}, data)["normalized_score"] == pytest.approx(100.0)
     assert "transitions  56" in data.summary() and "episodes     4" in data.summary()
     env = data.make_env()
@@ -645,7 +645,7 @@ def test_d4rl_names_are_torchrl_s_and_environments_gymnasium_s(tmp_path, monkeyp
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT (half_cheetah.xml's deprecated settotalmass) here
     from torchrl.data.datasets.d4rl_infos import D4RL_DATASETS
 
-    from torchrl_pql.data.datasets import D4RL_ENVS, D4RL_LEVELS, make_d4rl_env
+    from torchrl_pql.data.d4rl import D4RL_ENVS, D4RL_LEVELS, make_d4rl_env
 
     base = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2"
     for env_name in D4RL_ENVS:

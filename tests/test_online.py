@@ -9,7 +9,7 @@ import torch
 from torchrl.checkpoint import Checkpoint
 
 from test_trainer import checkpoint_files, config
-from torchrl_pql.data.datasets import load_dataset
+from torchrl_pql.data import load_dataset
 from torchrl_pql.data.generate import generate_dataset
 from torchrl_pql.online import make_replay_buffer
 from torchrl_pql.trainer import Interrupted, make_trainer, train
@@ -197,7 +197,7 @@ def test_a_minari_datasets_recovered_environment_acts_in_its_own_bounds(tmp_path
     import math
 
     from helpers import create_minari_dataset
-    from torchrl_pql.data.datasets import load_minari
+    from torchrl_pql.data.minari import load_minari
     from torchrl_pql.evaluate import make_torchrl_env
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))  # create_minari_dataset sets it too

@@ -2,7 +2,9 @@
 import pytest
 
 from torchrl_pql.config import PQLConfig, apply
-from torchrl_pql.data.datasets import DatasetError, parse_d4rl_name, parse_ogbench_name
+from torchrl_pql.data import DatasetError
+from torchrl_pql.data.d4rl import parse_d4rl_name
+from torchrl_pql.data.ogbench import parse_ogbench_name
 from torchrl_pql.presets import PAPER_DATASETS, task_preset
 
 ALL = [(table, paper, name) for table, names in PAPER_DATASETS.items() for paper, name in names.items()]

@@ -107,6 +107,8 @@ def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
 
     buffer = load_dataset("ogbench:cube-single-play-singletask-task2-v0", batch_size=32, root=tmp_path)
     assert isinstance(buffer, torchrl_pql.OGBenchExperienceReplay) and len(buffer) == 2000
+    # the buffer's storage is the loaded transitions, not a second copy of them
+    assert buffer[:]["observation"].data_ptr() == buffer.offline.data["observation"].data_ptr()
     batch = buffer.sample()
     obs, act = batch["observation"].shape[-1], batch["action"].shape[-1]
     assert batch["action"].abs().max() < 1 and batch["next", "reward"].shape == (32, 1)

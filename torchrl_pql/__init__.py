@@ -4,7 +4,7 @@ from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.time_sampler import BetaTimeSampler
 from torchrl_pql.update import make_update
-from torchrl_pql.data.datasets import OGBenchExperienceReplay, register as _register_datasets
+from torchrl_pql.data import OGBenchExperienceReplay, register as _register_datasets
 
 _register_datasets()  # torchrl.data.datasets.load_dataset("ogbench:<name>")
 

@@ -25,7 +25,7 @@ import re
 import sys
 
 from torchrl_pql.config import PQLConfig, apply, leaves
-from torchrl_pql.data.datasets import DatasetError, default_data_dir, load_dataset
+from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES
 from torchrl_pql.sweep import CLUSTERS

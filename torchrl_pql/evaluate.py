@@ -17,7 +17,7 @@ from torchrl.envs.gym_like import default_info_dict_reader
 from torchrl.envs.libs.gym import GymWrapper
 from torchrl.modules import OneStepPolicy
 
-from torchrl_pql.data.datasets import OfflineDataset
+from torchrl_pql.data import OfflineDataset
 
 
 class EvalPolicy(TensorDictModuleBase):
@@ -92,12 +92,12 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, on_epi
     the end of each episode."""
     gym_env = dataset.make_env()
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
-    if dataset.kind == "ogbench":
+    if dataset.hub == "ogbench":
         gym_env = SuccessInfo(gym_env)
     if on_episode_end is not None:
         gym_env = EpisodeEnd(gym_env, on_episode_end)
     env = GymWrapper(gym_env, device="cpu")
-    if dataset.kind == "ogbench":
+    if dataset.hub == "ogbench":
         # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's
         # preallocated rollout then resizes it on every evaluation (deprecated in torch)
         success_spec = {"success": Unbounded(shape=(1,), dtype=torch.float32)}

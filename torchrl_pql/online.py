@@ -25,7 +25,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers import RandomSampler
 
-from torchrl_pql.data.datasets import OfflineDataset
+from torchrl_pql.data import OfflineDataset
 from torchrl_pql.evaluate import make_torchrl_env
 from torchrl_pql.checkpoints import ResumeMismatch
 

@@ -29,7 +29,7 @@ from torchrl_pql.checkpoints import (
     verify,
 )
 from torchrl_pql.config import PQLConfig, to_dict, validate
-from torchrl_pql.data.datasets import OfflineDataset
+from torchrl_pql.data import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
 from torchrl_pql.hooks import Interrupted, NonFiniteError, StepEvaluatorHook, TrainLog, UpdateStepper
 from torchrl_pql.loss import PQLLoss
@@ -349,7 +349,7 @@ def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *
     settings are checked before the dataset is loaded.
     """
     from torchrl_pql.config import apply
-    from torchrl_pql.data.datasets import default_data_dir, load_dataset
+    from torchrl_pql.data import default_data_dir, load_dataset
     from torchrl_pql.presets import task_preset
 
     values, overrides = dict(values or {}), list(overrides)
@@ -370,7 +370,7 @@ def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, 
     import sys
 
     from torchrl_pql.config import from_dict
-    from torchrl_pql.data.datasets import default_data_dir, load_dataset
+    from torchrl_pql.data import default_data_dir, load_dataset
 
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "config.json").is_file():

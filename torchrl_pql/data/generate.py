@@ -29,7 +29,9 @@ from collections import defaultdict
 
 import numpy as np
 
-ENVS = ("cube-single", "cube-double", "scene", "puzzle-3x3", "puzzle-4x4")
+from torchrl_pql.data.ogbench import REGENERATED
+
+ENVS = REGENERATED  # the environments whose play datasets this module makes
 MAX_EPISODE_STEPS = 1001
 DEFAULT_EPISODES = 1000
 
