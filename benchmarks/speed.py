@@ -37,7 +37,7 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
 from torchrl_pql.config import COMPILE_MODES
 from torchrl_pql.study import hardware
-from torchrl_pql.trainer import flush_denormals
+from torchrl_pql.trainer import denormal_flush_coverage, flush_denormals
 from torchrl_pql.update import make_update
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
@@ -451,7 +451,7 @@ def main():
     torch._dynamo.config.recompile_limit = 256
     if args.threads:
         torch.set_num_threads(args.threads)
-    flushed = flush_denormals() if args.flush_denormal else 0.0  # before any parallel work
+    flushed = denormal_flush_coverage() if args.flush_denormal and flush_denormals() else 0.0  # before any parallel work
     if args.jax:
         if args.device != "cpu":
             try:

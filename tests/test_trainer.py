@@ -244,9 +244,10 @@ def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
     # torch's threads copy the setting when they start: set first, it covers all of them.
     code = (
         "import torch\n"
-        "from torchrl_pql.trainer import flush_denormals\n"
+        "from torchrl_pql.trainer import denormal_flush_coverage, flush_denormals\n"
         "torch.set_num_threads(2)\n"
-        "print(flush_denormals())\n"
+        "flush_denormals()\n"
+        "print(denormal_flush_coverage())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert float(out.stdout.split()[-1]) == 1.0

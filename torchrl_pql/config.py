@@ -28,7 +28,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 from torchrl.trainers.algorithms.configs.objectives import FQLLossConfig
 
-from torchrl_pql.jacobian import ESTIMATORS, PROBES, TARGETS, TIMES
+from torchrl_pql.jacobian import ESTIMATORS, PROBES, TARGETS, TIME_MODES
 from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import ACTIVATIONS, PAPER_HIDDEN_SIZES
 from torchrl_pql.time_sampler import WEIGHTINGS
@@ -76,7 +76,7 @@ class JacobianRegularizerConfig:
     estimator: str = arg("hutchinson", "penalty estimator", choices=ESTIMATORS)
     probe: str = arg("gaussian", "Hutchinson probe distribution", choices=PROBES)
     time: str = arg("uniform", "where the penalty is evaluated: uniform t (section 4.2) or shared with the BC term (Algorithm 1)",
-                    choices=TIMES, flag="regularizer-time")
+                    choices=TIME_MODES, flag="regularizer-time")
     batch_fraction: float = arg(1.0, "share of the batch the penalty is estimated on (1 = all)", flag="jacobian-batch-fraction")
     per_coordinate: bool = arg(True, "average the penalty over action coordinates like the flow loss", flag="jacobian-per-coordinate")
     warmup_steps: int = arg(0, "gradient steps over which lambda ramps up from 0 (0: constant, the paper's)", flag="jacobian-warmup")

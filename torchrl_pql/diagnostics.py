@@ -29,7 +29,7 @@ import torch
 
 from torchrl_pql.loss import PQLLoss
 
-TIMES = tuple(round(0.05 * i, 2) for i in range(20))  # 0, 0.05, ..., 0.95
+T_GRID = tuple(round(0.05 * i, 2) for i in range(20))  # 0, 0.05, ..., 0.95
 
 
 def _squared_jacobian_norm(outputs: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
@@ -41,7 +41,7 @@ def _squared_jacobian_norm(outputs: torch.Tensor, inputs: torch.Tensor) -> torch
     return total
 
 
-def flow_diagnostics(loss: PQLLoss, observation: torch.Tensor, action: torch.Tensor, *, times=TIMES, seed: int = 0) -> dict:
+def flow_diagnostics(loss: PQLLoss, observation: torch.Tensor, action: torch.Tensor, *, times=T_GRID, seed: int = 0) -> dict:
     """The diagnostics of the module docstring on a batch of dataset ``(observation, action)``."""
     generator = torch.Generator().manual_seed(seed)
     noise = torch.randn(action.shape, generator=generator)

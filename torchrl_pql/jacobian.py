@@ -12,7 +12,7 @@ from torch.func import jvp, vmap
 ESTIMATORS = ("hutchinson", "exact")
 PROBES = ("gaussian", "rademacher")
 PENALTIES = ("frobenius", "divergence")
-TIMES = ("uniform", "shared")
+TIME_MODES = ("uniform", "shared")
 TARGETS = ("velocity", "endpoint")
 
 
@@ -113,7 +113,7 @@ class JacobianRegularizer(nn.Module):
             ("estimator", estimator, ESTIMATORS),
             ("probe", probe, PROBES),
             ("penalty", penalty, PENALTIES),
-            ("time", time, TIMES),
+            ("time", time, TIME_MODES),
             ("target", target, TARGETS),
         ):
             if value not in allowed:

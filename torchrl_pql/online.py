@@ -10,12 +10,12 @@ phases. FQL's online choices (its ``main.py``):
 - exploration is the one-step policy's own input noise: the collector runs the training
   ``OneStepPolicy``, which draws z ~ N(0, I) per step and clips ``mu(s, z)`` to [-1, 1];
 - ``data.balanced_sampling`` off (FQL's default): one buffer of offline plus online
-  transitions sampled uniformly (:class:`UniformOfflineOnlineReplayBuffer`); on: half of
+  transitions sampled uniformly (:class:`UniformMixedReplayBuffer`); on: half of
   every batch offline, half online (torchrl's ``OfflineToOnlineReplayBuffer`` sampling),
   optionally annealed to all online over ``data.anneal_steps`` (torchrl's
   ``OfflineToOnlineAnnealHook``).
 
-Both buffers are checkpointed as the online rows collected so far (:class:`OfflineOnlineReplayBuffer`).
+Both buffers are checkpointed as the online rows collected so far (:class:`MixedReplayBuffer`).
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from torchrl_pql.evaluate import make_torchrl_env
 from torchrl_pql.checkpoints import ResumeMismatch
 
 
-class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):
+class MixedReplayBuffer(OfflineToOnlineReplayBuffer):
     """torchrl's ``OfflineToOnlineReplayBuffer`` (its sampling unchanged) with checkpoint state:
     the online rows collected so far and the current offline fraction; never the offline data.
 
@@ -60,7 +60,7 @@ class OfflineOnlineReplayBuffer(OfflineToOnlineReplayBuffer):
         self._offline_fraction = float(state["offline_fraction"])
 
 
-class UniformOfflineOnlineReplayBuffer(OfflineOnlineReplayBuffer):
+class UniformMixedReplayBuffer(MixedReplayBuffer):
     """torchrl's offline/online buffer sampled uniformly over the union of both, as FQL's single
     replay buffer (the offline dataset plus every online transition) is without
     ``balanced_sampling``.
@@ -122,7 +122,7 @@ class Gather:
 
 
 def make_replay_buffer(dataset: OfflineDataset, *, online_capacity: int, balanced: bool,
-                       device: str | torch.device = "cpu") -> OfflineOnlineReplayBuffer:
+                       device: str | torch.device = "cpu") -> MixedReplayBuffer:
     """The dataset (sampled uniformly with replacement) and room for ``online_capacity`` online
     transitions. The offline rows keep the keys an environment step also has (``episode``
     dropped), so offline and online rows concatenate into one batch."""
@@ -130,8 +130,8 @@ def make_replay_buffer(dataset: OfflineDataset, *, online_capacity: int, balance
     offline = ReplayBuffer(storage=TensorStorage(data, device=device), sampler=RandomSampler())
     online = LazyTensorStorage(max(online_capacity, 1), device=device)
     if balanced:
-        return OfflineOnlineReplayBuffer(offline, online_storage=online, offline_fraction=0.5)
-    return UniformOfflineOnlineReplayBuffer(offline, online_storage=online)
+        return MixedReplayBuffer(offline, online_storage=online, offline_fraction=0.5)
+    return UniformMixedReplayBuffer(offline, online_storage=online)
 
 
 def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.device = "cpu"):
@@ -162,4 +162,4 @@ def collector_factory(dataset: OfflineDataset, policy, *, device: str | torch.de
     return make
 
 
-__all__ = ["Gather", "OfflineOnlineReplayBuffer", "UniformOfflineOnlineReplayBuffer", "make_replay_buffer", "collector_factory"]
+__all__ = ["Gather", "MixedReplayBuffer", "UniformMixedReplayBuffer", "make_replay_buffer", "collector_factory"]

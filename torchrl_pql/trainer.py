@@ -41,19 +41,23 @@ from torchrl_pql.update import Update, make_update
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
 
 
-def flush_denormals() -> float:
-    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``); :func:`train`
-    does it for the run and restores the caller's setting after, ``torchrl-pql`` for the process.
+def flush_denormals() -> bool:
+    """Turns on flushing denormal floats to zero (``torch.set_flush_denormal``) for this thread and
+    the torch threads started after; returns whether the CPU can. :func:`train` does it for the run
+    and restores the caller's setting after, ``torchrl-pql`` for the process.
 
     Denormals slow CPU kernels as they accumulate in long compiled runs
     (``benchmarks/speed.py --no-flush-denormal`` measures it). The setting is per
     thread and torch's worker threads copy it when they start, so it covers them
     only if set before torch's first parallel operation (``torchrl-pql`` sets it
-    at start-up). Returns the share of a parallel operation's chunks that flush:
-    1.0 when every thread does, 0.0 where the CPU cannot flush.
+    at start-up); :func:`denormal_flush_coverage` measures how much it covers.
     """
-    if not torch.set_flush_denormal(True):
-        return 0.0
+    return torch.set_flush_denormal(True)
+
+
+def denormal_flush_coverage() -> float:
+    """The share of a parallel operation's chunks that flush denormals now: 1.0 when every torch
+    thread does, 0.0 where none does (or the CPU cannot)."""
     probe = torch.full((1 << 20,), 1e-39)  # large enough to be split across the threads
     return (probe * 1.0 == 0).float().mean().item()
 
@@ -245,7 +249,7 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
             evaluator, every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
-    # The checkpoint's "replay_buffer" is the online transitions only (OfflineOnlineReplayBuffer.state_dict).
+    # The checkpoint's "replay_buffer" is the online transitions only (MixedReplayBuffer.state_dict).
     return PQLTrainer(
         update=update,
         train_log=train_log,
@@ -295,9 +299,11 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
         threads, flushing = torch.get_num_threads(), denormals_flushed()
         if cfg.trainer.threads:
             torch.set_num_threads(cfg.trainer.threads)
-        if cfg.trainer.flush_denormal and (covered := flush_denormals()) < 1:
-            log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
-                "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
+        if cfg.trainer.flush_denormal:
+            flush_denormals()
+            if (covered := denormal_flush_coverage()) < 1:
+                log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
+                    "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
         try:
             return _train(cfg, dataset, run_dir, resume=resume, log=log)
         finally:  # as the caller had them
@@ -404,4 +410,4 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
 
 
-__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals"]
+__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]
