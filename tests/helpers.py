@@ -113,7 +113,7 @@ def create_minari_env_dataset(datasets_path, dataset_id, env_id, *, episodes, st
     import gymnasium as gym
     import minari
 
-    from torchrl_pql.data.minari import import_gymnasium_robotics
+    from torchrl_pql._compat import import_gymnasium_robotics
 
     import_gymnasium_robotics()  # registers Adroit, AntMaze and Kitchen
 

@@ -163,17 +163,6 @@ def minari_dataset(minari_made, monkeypatch):
     return minari_made
 
 
-def test_torchrl_015_minari_bug_is_real(minari_dataset, tmp_path):
-    """The bug our loader repairs: torchrl 0.15's MinariExperienceReplay stores zeros."""
-    from torchrl.data.datasets import MinariExperienceReplay
-
-    replay = MinariExperienceReplay(
-        "pqltest/pendulum/random-v0", batch_size=1, root=str(tmp_path), load_from_local_minari=True
-    )
-    assert len(replay) == 120
-    assert (replay[:]["observation"] == 0).all() and (replay[:]["action"] == 0).all()
-
-
 def test_minari_round_trip_through_torchrl(minari_dataset):
     dataset, root = minari_dataset
     data = load_minari("pqltest/pendulum/random-v0", root=root / "torchrl", download=False)
@@ -490,26 +479,6 @@ def test_antmaze_by_name_trains_and_evaluates_through_the_cli(antmaze_files, tmp
     assert result["episode_length"] == 1000 and result["success"] in (0.0, 100.0)
     assert main(["info", "ogbench:antmaze-large-navigate-v0", "--data-dir", str(tmp_path)]) == 0
     assert "validation   59 transitions" in capsys.readouterr().out
-
-
-def test_gymnasium_robotics_joint_types_are_compared_as_ints():
-    """MuJoCo >= 3.12's enums are not equal to numpy ints from the model's side, which
-    breaks gymnasium-robotics 1.4.2's joint helpers; import_gymnasium_robotics mends only that."""
-    import mujoco
-    from gymnasium_robotics.utils import mujoco_utils
-
-    from torchrl_pql.data.minari import import_gymnasium_robotics
-
-    import_gymnasium_robotics()
-    import_gymnasium_robotics()  # idempotent
-    seen = mujoco_utils.mujoco
-    assert seen.mj_name2id is mujoco.mj_name2id and seen.mjtObj is mujoco.mjtObj
-    assert np.int32(3) in (seen.mjtJoint.mjJNT_HINGE, seen.mjtJoint.mjJNT_SLIDE)
-    assert seen.mjtJoint.mjJNT_FREE == int(mujoco.mjtJoint.mjJNT_FREE)
-    model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint name="j" type="slide"/><geom size="0.1"/></body></worldbody></mujoco>')
-    data = mujoco.MjData(model)
-    data.qpos[0] = 0.25
-    assert mujoco_utils.get_joint_qpos(model, data, "j").tolist() == [0.25]
 
 
 # ----------------------------------------------------------------------------- D4RL gym-mujoco

@@ -86,7 +86,7 @@ def test_torchrls_default_step_writes_nan_into_the_parameters_where_the_stepper_
 
     import torch
 
-    from torchrl_pql.hooks import NonFiniteError
+    from torchrl_pql.update import NonFiniteError
 
     poisoned = synthetic_dataset(reward=math.nan)
     trainer = make_trainer(config(tmp_path / "ours", steps=2), poisoned)

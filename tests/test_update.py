@@ -6,7 +6,7 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 
 from helpers import ACT, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
-from torchrl_pql.hooks import NonFiniteError
+from torchrl_pql.update import NonFiniteError
 from torchrl_pql.update import make_update
 
 

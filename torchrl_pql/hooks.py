@@ -20,10 +20,7 @@ import time
 from torchrl.trainers import OptimizationStepper, TrainerHookBase
 
 from torchrl_pql.evaluate import scores
-
-
-class NonFiniteError(RuntimeError):
-    """A loss or gradient became NaN or infinite; the message names the term and step."""
+from torchrl_pql.update import NonFiniteError
 
 
 class Interrupted(RuntimeError):
@@ -228,7 +225,6 @@ class StepEvaluatorHook(TrainerHookBase):
 __all__ = [
     "UpdateStepper",
     "Interrupted",
-    "NonFiniteError",
     "StepEvaluatorHook",
     "TrainLog",
 ]

@@ -31,12 +31,12 @@ from torchrl_pql.checkpoints import (
 from torchrl_pql.config import PQLConfig, to_dict, validate
 from torchrl_pql.data import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
-from torchrl_pql.hooks import Interrupted, NonFiniteError, StepEvaluatorHook, TrainLog, UpdateStepper
+from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
 from torchrl_pql.rundir import RunExists, check_resume, hold
-from torchrl_pql.update import Update, make_update
+from torchrl_pql.update import NonFiniteError, Update, make_update
 
 CHECKPOINTS = "checkpoints"  # the rotation directory inside a run directory
 

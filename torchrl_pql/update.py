@@ -10,7 +10,7 @@ NaN or infinity reaches the parameters, checked on the device:
   ``torch.amp.GradScaler`` does): a non-finite step changes no parameter and no optimizer state;
 - the first such step, its term and the terms' values are recorded on the device;
 - the host reads that record only at a boundary (:meth:`Update.check`: a log row, a checkpoint,
-  the end), one synchronisation, and raises :class:`~torchrl_pql.hooks.NonFiniteError` naming
+  the end), one synchronisation, and raises :class:`NonFiniteError` naming
   the step and the term.
 
 Between boundaries nothing reads a tensor on the host (``tests/test_update.py`` counts it).
@@ -20,7 +20,10 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_pql.hooks import NonFiniteError
+
+class NonFiniteError(RuntimeError):
+    """A loss or gradient became NaN or infinite; the message names the term and step."""
+
 
 GRAD_NORM = "gradient norm"
 
@@ -193,4 +196,4 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
                   scope=scope)
 
 
-__all__ = ["Update", "make_update"]
+__all__ = ["NonFiniteError", "Update", "make_update"]

@@ -3,16 +3,13 @@ FQL reads them (``d4rl.qlearning_dataset``)."""
 from __future__ import annotations
 
 import functools
-import os
 import pathlib
 import re
 import warnings
-from collections.abc import Callable
-
 import numpy as np
 from tensordict import TensorDict
-from torchrl.data.datasets import D4RLExperienceReplay
 
+from torchrl_pql._compat import CheckedD4RLExperienceReplay, environment_restored
 from torchrl_pql.data.common import DatasetError, OfflineDataset, to_unit_actions, transitions, validate_transitions
 
 
@@ -69,18 +66,6 @@ def check_d4rl_file(raw: TensorDict, where: str, observation_shape: tuple, actio
             raise DatasetError(f"{where}: key {key!r} has shape {value.shape}, expected {shapes.get(key, (n,))}")
 
 
-class _CheckedD4RLExperienceReplay(D4RLExperienceReplay):
-    """TorchRL's D4RL dataset, with ``check`` called on the downloaded file's contents first."""
-
-    def __init__(self, dataset_id: str, *, check: Callable[[TensorDict], None], **kwargs) -> None:
-        self._check = check
-        super().__init__(dataset_id, **kwargs)
-
-    def _process_data_from_env(self, dataset, env=None):  # where torchrl hands over the file's contents
-        self._check(dataset)
-        return super()._process_data_from_env(dataset, env)
-
-
 def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
     """Loads a D4RL gym-mujoco v2 dataset with TorchRL's ``D4RLExperienceReplay``
     (``direct_download=True``: D4RL's hdf5 file from its URL, memory-mapped under
@@ -128,20 +113,15 @@ def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> Offlin
     if not download and not target.exists():
         raise DatasetError(f"{where}: {target} is missing and downloading is off")
     file = f"{where}: {url.rsplit('/', 1)[1]}"
-    previous = os.environ.get("D4RL_DATASET_DIR")  # torchrl points it at its temporary download directory
     try:
-        replay = _CheckedD4RLExperienceReplay(
-            name, check=lambda raw: check_d4rl_file(raw, file, *shapes),
-            batch_size=1, direct_download=True, root=str(root), download=download,
-        )
+        with environment_restored("D4RL_DATASET_DIR"):  # torchrl points it at its temporary download directory
+            replay = CheckedD4RLExperienceReplay(
+                name, check=lambda raw: check_d4rl_file(raw, file, *shapes),
+                batch_size=1, direct_download=True, root=str(root), download=download,
+            )
     except (urllib.error.URLError, http.client.HTTPException, OSError) as err:
         reason = " ".join(f"{type(err).__name__}: {err}".split())
         raise DatasetError(f"{where}: the download of {url} failed ({reason}); it would be saved as {target}") from err
-    finally:
-        if previous is None:
-            os.environ.pop("D4RL_DATASET_DIR", None)
-        else:
-            os.environ["D4RL_DATASET_DIR"] = previous
     stored = replay[:]
     obs, next_obs = stored["observation"].numpy(), stored["next", "observation"].numpy()
     terminated = stored["next", "terminated"].numpy().reshape(-1)

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import pathlib
-import types
 
 import numpy as np
-import torch
 
+from torchrl_pql._compat import import_gymnasium_robotics, quiet_hub_retries, repair_minari_storage
 from torchrl_pql.data.common import DatasetError, OfflineDataset, to_unit_actions, transitions, validate_transitions
 
 
@@ -57,39 +56,6 @@ def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
     return {k: np.concatenate(v) for k, v in parts.items()}, order
 
 
-class _IntJointTypes(types.ModuleType):
-    """MuJoCo as gymnasium-robotics' joint helpers mean it: every attribute is MuJoCo's,
-    except that the joint types in ``mjtJoint`` are plain ints."""
-
-    def __init__(self, mujoco):
-        super().__init__(mujoco.__name__)
-        self._mujoco = mujoco
-        self.mjtJoint = types.SimpleNamespace(**{name: int(value) for name, value in mujoco.mjtJoint.__members__.items()})
-
-    def __getattr__(self, name):
-        return getattr(self._mujoco, name)
-
-
-def import_gymnasium_robotics():
-    """Imports gymnasium-robotics, which registers D4RL's Adroit, Kitchen and AntMaze environments.
-
-    Written here because no gymnasium-robotics release has the fix yet: from MuJoCo 3.12 on
-    (pybind11 3.1), ``mjtJoint.mjJNT_HINGE == numpy.int32(3)`` is False, so the joint helpers of
-    gymnasium-robotics 1.4.2 (``assert joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``) reject every
-    hinge and slide joint and ``FrankaKitchen-v1`` cannot reset. Where MuJoCo has that behaviour,
-    the helpers' module sees the joint types as plain ints, the comparison they mean; nothing
-    else changes.
-    """
-    import gymnasium_robotics
-    import mujoco
-    from gymnasium_robotics.utils import mujoco_utils
-
-    hinge = mujoco.mjtJoint.mjJNT_HINGE
-    if not hinge == np.int32(int(hinge)) and not isinstance(mujoco_utils.mujoco, _IntJointTypes):
-        mujoco_utils.mujoco = _IntJointTypes(mujoco)
-    return gymnasium_robotics
-
-
 def _make_minari_env(dataset):
     def make_env():
         import_gymnasium_robotics()
@@ -101,10 +67,9 @@ def _make_minari_env(dataset):
 def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
     """Loads a Minari dataset through TorchRL's ``MinariExperienceReplay``.
 
-    torchrl 0.15 returns all-zero storage (it memory-maps an empty copy of the
-    data it read). We detect that by comparing with Minari's own episodes and,
-    when the storage disagrees, write Minari's values into it; the result is
-    then checked equal to what Minari reads. Dict observations are stored by
+    torchrl 0.15 returns all-zero storage; :func:`~torchrl_pql._compat.repair_minari_storage`
+    compares it with Minari's own episodes and, where they disagree, writes Minari's values
+    into it, checked equal to what Minari reads. Dict observations are stored by
     TorchRL as nested keys and flattened here (:func:`observation_order`).
     """
     import minari
@@ -114,41 +79,24 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     local = dataset_id in minari.list_local_datasets()
     if not local and not download:
         raise DatasetError(f"{where}: not in the local Minari cache ({minari.storage.get_dataset_path()})")
-    from huggingface_hub.utils import logging as hub_logging  # Minari's remote client
-
-    level = hub_logging.get_verbosity()
-    hub_logging.set_verbosity_error()  # its per-retry warnings would precede our one-line error
     try:
-        dataset = minari.load_dataset(dataset_id, download=not local)
+        with quiet_hub_retries():  # its per-retry warnings would precede our one-line error
+            dataset = minari.load_dataset(dataset_id, download=not local)
     except Exception as err:  # minari raises several types for unknown or unreachable ids
         reason = " ".join(f"{type(err).__name__}: {err}".split())
         target = minari.storage.get_dataset_path(dataset_id)
         raise DatasetError(f"{where}: Minari could not load it ({reason}); it would be saved in {target}") from err
-    finally:
-        hub_logging.set_verbosity(level)
     expected, order = _minari_arrays(dataset)
     validate_transitions({"/".join(k) if isinstance(k, tuple) else k: v for k, v in expected.items()}, where)
     replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay
         f"minari:{dataset_id}", batch_size=1, root=str(root), download=True, load_from_local_minari=True
     )
-    stored = replay[:]
     n = len(expected["action"])
-
-    def matches(td) -> bool:
-        return all(np.array_equal(td.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items())
-
-    if stored.shape[0] != n:
-        raise DatasetError(f"{where}: TorchRL stored {stored.shape[0]} transitions, Minari has {n}")
-    if not matches(stored):
-        # torchrl 0.15 bug: the memory map is empty. Write Minari's values into TorchRL's storage.
-        fixed = stored.clone()
-        for key, value in expected.items():
-            fixed.set(key, torch.as_tensor(value).to(fixed.get(key).dtype).reshape(fixed.get(key).shape))
-        fixed.set(("next", "done"), fixed.get(("next", "terminated")) | fixed.get(("next", "truncated")))
-        replay.storage.set(torch.arange(n), fixed, set_cursor=False)
-        stored = replay[:]
-        if not matches(stored):
-            raise DatasetError(f"{where}: TorchRL's storage still differs from Minari's episodes after the repair")
+    if len(replay) != n:
+        raise DatasetError(f"{where}: TorchRL stored {len(replay)} transitions, Minari has {n}")
+    stored = repair_minari_storage(replay, expected)
+    if stored is None:
+        raise DatasetError(f"{where}: TorchRL's storage still differs from Minari's episodes after the repair")
     space = dataset.spec.action_space
     low, high = np.asarray(space.low, np.float64).reshape(-1), np.asarray(space.high, np.float64).reshape(-1)
     action, clipped = to_unit_actions(stored["action"].numpy().astype(np.float64), low, high, where)

@@ -1,0 +1,134 @@
+"""Every patch of third-party behaviour, in one place.
+
+Each one is applied only where the behaviour it mends is there (a feature check), names the
+upstream change it waits for, and has a test in ``tests/test_compat.py`` that fails when the
+patch stops working or stops being needed.
+
+- :func:`import_gymnasium_robotics`: gymnasium-robotics' joint helpers and MuJoCo >= 3.12's enums;
+- :func:`repair_minari_storage`: torchrl 0.15's ``MinariExperienceReplay`` stores zeros;
+- :class:`CheckedD4RLExperienceReplay`: torchrl's D4RL reader has no hook before it processes a
+  file's contents (we check them there);
+- :func:`environment_restored`: torchrl's D4RL download leaves ``D4RL_DATASET_DIR`` set;
+- :func:`quiet_hub_retries`: huggingface_hub warns on every retry of a failed download.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import types
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data.datasets import D4RLExperienceReplay
+
+
+class _IntJointTypes(types.ModuleType):
+    """MuJoCo as gymnasium-robotics' joint helpers mean it: every attribute is MuJoCo's,
+    except that the joint types in ``mjtJoint`` are plain ints."""
+
+    def __init__(self, mujoco):
+        super().__init__(mujoco.__name__)
+        self._mujoco = mujoco
+        self.mjtJoint = types.SimpleNamespace(**{name: int(value) for name, value in mujoco.mjtJoint.__members__.items()})
+
+    def __getattr__(self, name):
+        return getattr(self._mujoco, name)
+
+
+def import_gymnasium_robotics():
+    """Imports gymnasium-robotics, which registers D4RL's Adroit, Kitchen and AntMaze environments.
+
+    Upstream: a gymnasium-robotics release after 1.4.2 that compares ints. From MuJoCo 3.12 on
+    (pybind11 3.1), ``mjtJoint.mjJNT_HINGE == numpy.int32(3)`` is False, so the joint helpers of
+    gymnasium-robotics 1.4.2 (``assert joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``) reject every
+    hinge and slide joint and ``FrankaKitchen-v1`` cannot reset. Where MuJoCo has that behaviour,
+    the helpers' module sees the joint types as plain ints, the comparison they mean; nothing
+    else changes.
+    """
+    import gymnasium_robotics
+    import mujoco
+    from gymnasium_robotics.utils import mujoco_utils
+
+    hinge = mujoco.mjtJoint.mjJNT_HINGE
+    if not hinge == np.int32(int(hinge)) and not isinstance(mujoco_utils.mujoco, _IntJointTypes):
+        mujoco_utils.mujoco = _IntJointTypes(mujoco)
+    return gymnasium_robotics
+
+
+
+
+def repair_minari_storage(replay, expected: dict) -> TensorDict | None:
+    """The transitions of torchrl's ``MinariExperienceReplay`` ``replay``, written from Minari's
+    own arrays ``expected`` (TorchRL's keys -> arrays) where its storage differs from them; ``None``
+    if they still differ after the write.
+
+    torchrl 0.15 memory-maps an empty copy of the data it read, so every value is zero.
+    Upstream: a torchrl release whose ``MinariExperienceReplay`` keeps the values. Where the
+    storage is right (a fixed torchrl) nothing is written.
+    """
+    def matches(td) -> bool:
+        return all(np.array_equal(td.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items())
+
+    stored = replay[:]
+    if matches(stored):
+        return stored
+    fixed = stored.clone()
+    for key, value in expected.items():
+        fixed.set(key, torch.as_tensor(value).to(fixed.get(key).dtype).reshape(fixed.get(key).shape))
+    fixed.set(("next", "done"), fixed.get(("next", "terminated")) | fixed.get(("next", "truncated")))
+    replay.storage.set(torch.arange(len(stored)), fixed, set_cursor=False)
+    stored = replay[:]
+    return stored if matches(stored) else None
+
+
+class CheckedD4RLExperienceReplay(D4RLExperienceReplay):
+    """torchrl's ``D4RLExperienceReplay``, with ``check`` called on the downloaded file's contents
+    before torchrl processes them.
+
+    The one place torchrl hands them over is its private ``_process_data_from_env``; if a torchrl
+    release renames it, this class refuses to be made rather than skip the check. Upstream: a
+    public hook (or validation) on the raw file.
+    """
+
+    def __init__(self, dataset_id: str, *, check: Callable[[TensorDict], None], **kwargs) -> None:
+        if "_process_data_from_env" not in vars(D4RLExperienceReplay):
+            raise RuntimeError("torchrl's D4RLExperienceReplay has no _process_data_from_env: "
+                               "torchrl_pql cannot check the D4RL file's contents with this torchrl")
+        self._check = check
+        super().__init__(dataset_id, **kwargs)
+
+    def _process_data_from_env(self, dataset, env=None):
+        self._check(dataset)
+        return super()._process_data_from_env(dataset, env)
+
+
+@contextlib.contextmanager
+def environment_restored(*names: str):
+    """Leaves the environment variables ``names`` as they were before the block. torchrl's D4RL
+    download sets ``D4RL_DATASET_DIR`` to its temporary directory and never restores it.
+    Upstream: a torchrl release that restores it."""
+    previous = {name: os.environ.get(name) for name in names}
+    try:
+        yield
+    finally:
+        for name, value in previous.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+@contextlib.contextmanager
+def quiet_hub_retries():
+    """huggingface_hub (Minari's remote client) at error level for the block: it warns on every
+    retry of a failed download, before our one-line error. Upstream: none (its choice)."""
+    from huggingface_hub.utils import logging as hub_logging
+
+    level = hub_logging.get_verbosity()
+    hub_logging.set_verbosity_error()
+    try:
+        yield
+    finally:
+        hub_logging.set_verbosity(level)
