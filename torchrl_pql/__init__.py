@@ -1,4 +1,45 @@
-"""torchrl_pql: PDE-regularized Q-learning (PQL) for TorchRL."""
+"""torchrl_pql: PDE-regularized Q-learning (PQL) for TorchRL.
+
+PQLLoss(flow_policy, actor_network, qvalue_network, *, num_qvalue_nets=2, alpha=10.0, q_aggregation="mean", normalize_q_loss=False, reduction="mean", time_sampler=BetaTimeSampler(3.0), jacobian_regularizer=JacobianRegularizer())
+    the objective: outputs ``loss_flow``, ``loss_pde``, ``loss_actor``, ``loss_qvalue`` and
+    diagnostics (``jacobian_norm_sq``, ``time_weight``); ``flow_loss`` (eq. 11) returns
+    FQLLoss's type, ``pde_loss`` (L_PDE, eq. 7, 9) returns ``(loss, metadata)``; with both PQL
+    pieces ``None`` it equals ``FQLLoss`` exactly (tested)
+
+PQLLoss.from_variant(name, flow, actor, critics, time_sampler={...}, jacobian_regularizer={...})
+    the paper's ablations: ``pql``, ``no_pde`` (PQL-PDE), ``uniform_time`` (PQL-Beta),
+    ``divergence`` (PQL with Div), ``fql``
+
+BetaTimeSampler(alpha=3.0, beta=None, weighting="paper")
+    ``sample(shape)`` returns ``(time, weight)``; weighting ``paper``, ``importance`` (Prop. 1)
+    or ``none``
+
+JacobianRegularizer(weight=0.015, num_probes=1, estimator="hutchinson", probe="gaussian", penalty="frobenius", time="uniform", batch_fraction=1.0, per_coordinate=True, warmup_steps=0)
+    the penalty; the JVP of Linear/GELU velocity MLPs (``nn.Sequential`` or torchrl's ``MLP``)
+    is plain autograd ops (``mlp_jvp``, equal to ``torch.func.jvp``, compilable); other networks
+    use ``torch.func.jvp``, with a warning
+
+make_pql_networks(observation_dim, action_dim, *, hidden_sizes=(512,)*4, activation="gelu", ...)
+    ``FlowMatchingPolicy``, ``OneStepPolicy``, 2 LayerNorm critics, FQL's initialisation
+
+torchrl_pql.config.PQLConfig
+    the one configuration: ``loss`` (torchrl's ``FQLLossConfig`` + ``variant``,
+    ``time_sampler``, ``jacobian_regularizer``), ``networks``, ``optim``, ``data``, ``eval``,
+    ``logger``, ``trainer``; in Hydra's ConfigStore as ``pql`` (and ``loss=pql``)
+
+torchrl_pql.trainer.make_trainer(cfg, dataset)
+    (``cfg.trainer.run_dir`` set) a ``PQLTrainer``: torchrl's ``OfflineToOnlineTrainer`` with PQL's stepper and
+    hooks (``torchrl_pql.hooks``) and, online, the collector and buffer of
+    ``torchrl_pql.online``
+
+make_update(loss, optimizer, target_updater, *, compile=True, mode="default", cudagraphs=False)
+    one function for the loss, its backward, the optimizer step and the target update, compiled
+    whole; it never reads a tensor on the host (``check()`` names a non-finite step)
+
+torchrl_pql.sweep, torchrl_pql.study, torchrl_pql.diagnostics
+    submitit sweeps; rliable aggregation (IQM, CIs, profiles); the flow's Jacobian over t, path
+    straightness, noise sensitivity
+"""
 from torchrl_pql.jacobian import JacobianRegularizer
 from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import make_pql_networks
