@@ -28,11 +28,15 @@ def networks():
     return make_pql_networks(OBS, ACT, hidden_sizes=[32, 32])
 
 
-@pytest.fixture
-def no_network(monkeypatch):
-    """Internet connections fail as they do offline (name lookups and TCP connects);
-    local sockets (multiprocessing) still work. Tests that could reach a hub use it.
-    The Hugging Face client's retries (Minari's remote) go on without their waits."""
+LOOPBACK = {"localhost", "127.0.0.1", "::1"}
+
+
+@pytest.fixture(autouse=True)
+def no_network(process_state_does_not_leak, monkeypatch):  # the state check outlives monkeypatch's undo
+    """Every test: connections to other hosts fail as they do offline (name lookups and TCP
+    connects); loopback and local sockets (multiprocessing, wandb's service) still work. The
+    Hugging Face client's retries (Minari's remote) go on without their waits. Subprocesses a
+    test starts are not covered: they train on local files only."""
     import socket
 
     import huggingface_hub.utils._http as hf_http
@@ -40,26 +44,56 @@ def no_network(monkeypatch):
     def refuse(*args, **kwargs):
         raise OSError("network is unreachable (blocked by the test)")
 
-    real_connect = socket.socket.connect
+    real_getaddrinfo, real_connect, real_create = socket.getaddrinfo, socket.socket.connect, socket.create_connection
+
+    def getaddrinfo(host, *args, **kwargs):
+        if host is None or host in LOOPBACK:
+            return real_getaddrinfo(host, *args, **kwargs)
+        refuse()
 
     def connect(self, address):
-        if self.family in (socket.AF_INET, socket.AF_INET6):
+        if self.family in (socket.AF_INET, socket.AF_INET6) and address[0] not in LOOPBACK:
             refuse()
         return real_connect(self, address)
 
-    monkeypatch.setattr(socket, "getaddrinfo", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
+    def create_connection(address, *args, **kwargs):
+        if address[0] not in LOOPBACK:
+            refuse()
+        return real_create(address, *args, **kwargs)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    monkeypatch.setattr(socket, "create_connection", create_connection)
     monkeypatch.setattr(socket.socket, "connect", connect)
     monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)
 
 
-ISOLATED = ("WANDB_MODE", "MINARI_DATASETS_PATH", "D4RL_DATASET_DIR")
+# Third-party modules that set environment variables when first imported (gymnasium-robotics imports
+# pygame's settings, SDL_AUDIODRIVER; jax sets TPU_SKIP_MDS_QUERY and TF_CPP_MIN_LOG_LEVEL): imported
+# here, before the first test's snapshot, so that no test is blamed for an import.
+for _module in ("gymnasium_robotics", "minari.data_collector", "jax"):
+    __import__(_module)
+
+
+def process_state() -> dict:
+    """What a test must leave as it found it: the environment variables (but pytest's own and
+    inductor's private bookkeeping), torch's thread count and whether this thread flushes
+    denormal floats (torch has no getter: a probe)."""
+    return {
+        "environment": {k: v for k, v in os.environ.items() if k != "PYTEST_CURRENT_TEST" and not k.startswith("_TORCHINDUCTOR")},
+        "torch threads": torch.get_num_threads(),
+        "denormals flushed": bool((torch.tensor([1e-39]) * 1.0 == 0).item()),
+    }
 
 
 @pytest.fixture(autouse=True)
-def environment_does_not_leak():
-    """A test may set these only through monkeypatch: the next test sees what this one saw."""
-    before = {key: os.environ.get(key) for key in ISOLATED}
+def process_state_does_not_leak():
+    """A test may change these only through monkeypatch (which restores them): the next test
+    sees what this one saw. A library call that changes them fails the test that made it."""
+    before = process_state()
     yield
-    after = {key: os.environ.get(key) for key in ISOLATED}
-    assert after == before, f"the test changed the process environment: {before} -> {after}"
+    after = process_state()
+    changed = {key: (before[key], after[key]) for key in before if before[key] != after[key]}
+    if "environment" in changed:
+        old, new = changed["environment"]
+        changed["environment"] = {k: (old.get(k), new.get(k)) for k in old.keys() | new.keys() if old.get(k) != new.get(k)}
+    assert not changed, f"the test changed the process state (before, after): {changed}"

@@ -207,9 +207,13 @@ def test_a_signal_checkpoints_and_exits_130(data_dir, tmp_path, sig):
          *TINY, "--steps", "10000000", "--log-interval", "1", "--eval-episodes", "0", "--checkpoint-interval", "1000000"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    wait_for(run / "logs" / "scalars" / "train" / "loss_flow.csv")
-    proc.send_signal(sig)
-    out, err = proc.communicate(timeout=120)
+    try:
+        wait_for(run / "logs" / "scalars" / "train" / "loss_flow.csv")
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=120)
+    finally:  # a 10^7-step run is not left behind
+        proc.kill()
+        proc.wait(timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert f"torchrl-pql: interrupted: {signal.Signals(sig).name} at step" in err
     checkpoints = sorted((run / "checkpoints").iterdir())

@@ -29,8 +29,14 @@ def test_generation_is_seeded_and_reproducible(ogbench_file, tmp_path):
     assert np.abs(a["actions"]).max() <= 1
     val = np.load(str(ogbench_file).replace(".npz", "-val.npz"))
     assert val["observations"].shape[0] == 1001
+    import random
+
+    np.random.seed(7), random.seed(7)
+    expected = np.random.rand(), random.random()
+    np.random.seed(7), random.seed(7)
     other = generate_dataset("cube-single", tmp_path / "s1", episodes=2, seed=1, workers=1, progress=False)
     assert not np.array_equal(np.load(other)["actions"], a["actions"])
+    assert (np.random.rand(), random.random()) == expected  # in-process, the global generators are left as found
 
 
 def test_ogbench_loads_with_relabelled_rewards(ogbench_file):

@@ -16,11 +16,9 @@ from torchrl_pql.trainer import Interrupted, make_trainer, train
 
 
 @pytest.fixture(scope="module")
-def cube():
+def cube(tmp_path_factory):
     """2 cube-single play episodes (2,000 transitions), OGBench's task 2."""
-    import tempfile
-
-    path = generate_dataset("cube-single", tempfile.mkdtemp(), episodes=2, seed=0, workers=1, progress=False)
+    path = generate_dataset("cube-single", tmp_path_factory.mktemp("cube"), episodes=2, seed=0, workers=1, progress=False)
     return load_dataset(str(path))
 
 
@@ -122,8 +120,9 @@ def test_a_signal_during_the_online_phase_checkpoints_and_resume_continues_there
 
     def interrupt_at_step_25(self, step, losses):
         log(self, step, losses)
-        if step == 25:
-            os.kill(os.getpid(), signal.SIGINT)  # what Ctrl-C does; stop_on_signal handles it
+        if step == 25:  # what Ctrl-C does; stop_on_signal handles it (without its handler it would stop pytest)
+            assert signal.getsignal(signal.SIGINT) not in (signal.default_int_handler, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGINT)
 
     cfg = online_config(tmp_path, steps=10, online_steps=30, checkpoint_interval=100)
     with monkeypatch.context() as patch:

@@ -94,7 +94,8 @@ def test_a_result_of_other_settings_is_not_reused(cube, tmp_path, capsys):
 def test_local_job_killed_mid_run_resumes_from_its_checkpoint_when_resubmitted(cube, tmp_path):
     import time
 
-    sweep = Sweep(tmp_path / "sweep", base=(*TINY, "trainer.steps=1500", "eval.episodes=0", "trainer.checkpoint_interval=20"))
+    settings = (*TINY, "eval.episodes=0", "trainer.checkpoint_interval=20")
+    sweep = Sweep(tmp_path / "sweep", base=(*settings, "trainer.steps=10000000"))  # it cannot finish before the kill
     runs = make_runs([cube], ["pql"], [0])
     [job] = submit(runs, sweep, cluster="local")
     checkpoints = sweep.run_dir(runs[0]) / "checkpoints"
@@ -104,15 +105,18 @@ def test_local_job_killed_mid_run_resumes_from_its_checkpoint_when_resubmitted(c
     job.cancel()  # SIGINT, then SIGKILL: the run stops part-way
     with pytest.raises(Exception):
         job.result()
+    while not job.done():  # the killed process is gone: nothing is written after this
+        time.sleep(0.2)
     assert not sweep.result_file(runs[0]).exists()
-    [again] = submit(runs, sweep, cluster="local")
+    saved = max(int(p.name.split("-")[1]) for p in checkpoints.glob("checkpoint-*"))  # what a resume must start from
+    shorter = Sweep(tmp_path / "sweep", base=(*settings, f"trainer.steps={saved + 40}"))  # the budget may change
+    [again] = submit(runs, shorter, cluster="local")
     again.result()
     log = open(again.paths.stdout).read()
-    resumed_at = int(log.split("at step ")[1].split()[0])
-    assert "resumed" in log and 0 < resumed_at < 1500
-    metrics = json.loads((sweep.run_dir(runs[0]) / "metrics.json").read_text())
-    assert [r["step"] for r in metrics["train"]][-1] == 1500
-    assert sweep.result_file(runs[0]).exists()
+    assert f"at step {saved} " in log and "resumed" in log
+    metrics = json.loads((shorter.run_dir(runs[0]) / "metrics.json").read_text())
+    assert [r["step"] for r in metrics["train"]][-1] == saved + 40
+    assert shorter.result_file(runs[0]).exists()
 
 
 @pytest.mark.slow

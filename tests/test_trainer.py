@@ -164,11 +164,14 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
         "try:\n    train(cfg, synthetic_dataset())\nexcept Interrupted as e:\n    print('interrupted', e, flush=True); sys.exit(130)\n"
     ) % (os.path.dirname(__file__), str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
-    assert proc.stdout.readline().strip() == "started"
-    wait_for(tmp_path / "logs" / "scalars" / "train" / "loss_flow.csv")  # training has taken a step
-    proc.send_signal(sig)
-    out, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 130, out
+    try:
+        wait_for(tmp_path / "logs" / "scalars" / "train" / "loss_flow.csv")  # training has taken a step
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+    finally:  # a 10^7-step run is not left behind
+        proc.kill()
+        proc.wait(timeout=60)
+    assert out.startswith("started") and proc.returncode == 130, out
     assert signal.Signals(sig).name in out
     payload = load_latest_checkpoint(tmp_path)
     assert payload is not None and payload["step"] > 0
@@ -341,3 +344,15 @@ def test_a_checkpoint_of_release_0_1_0_resumes_exactly(tmp_path):
         assert got["step"] == want["step"]
         for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue"):
             assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-7), (got["step"], key)
+
+
+def test_training_leaves_the_global_generators_as_it_found_them(tmp_path):
+    import random
+
+    import numpy as np
+
+    np.random.seed(7), random.seed(7), torch.manual_seed(7)
+    expected = np.random.rand(), random.random(), torch.rand(()).item()
+    np.random.seed(7), random.seed(7), torch.manual_seed(7)
+    train(config(tmp_path, steps=2), synthetic_dataset())  # seeds all three with trainer.seed inside
+    assert (np.random.rand(), random.random(), torch.rand(()).item()) == expected

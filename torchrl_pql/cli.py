@@ -325,9 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     args, extra = parser.parse_known_args(argv)
     quiet_third_party()
     overrides = _split_overrides(parser, args, extra)
-    if args.command == "train" and getattr(args, "trainer.flush_denormal", True):
-        from torchrl_pql.trainer import flush_denormals
+    flush = args.command == "train" and getattr(args, "trainer.flush_denormal", True)
+    if flush:
+        from torchrl_pql.trainer import denormals_flushed, flush_denormals
 
+        flushing = denormals_flushed()
         flush_denormals()  # before any parallel torch work, so every torch thread inherits it
     try:
         if args.command in ("train", "sweep"):
@@ -339,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
     except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, ValueError, OSError) as err:
         print(f"torchrl-pql: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        if flush and not flushing:  # main() called from Python leaves the caller's setting
+            import torch
+
+            torch.set_flush_denormal(False)
 
 
 if __name__ == "__main__":

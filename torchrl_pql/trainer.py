@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
+import random
+import sys
 import warnings
 
+import numpy as np
 import torch
 from torchrl.checkpoint import Checkpoint
 from torchrl.objectives import SoftUpdate
@@ -184,8 +188,6 @@ class TargetUpdatedInStep(TargetNetUpdater):
 def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
     if cfg.logger.backend == "none":
         return None
-    import os
-
     from torchrl.record.loggers import get_logger
 
     if cfg.logger.backend == "wandb":
@@ -284,7 +286,8 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
     ones (one environment step each), through torchrl's OfflineToOnlineTrainer; returns the run's metrics.
 
     With ``resume``, continues from the run directory's newest readable checkpoint.
-    Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and
+    torch's thread count, denormal flushing and the torch, numpy and ``random`` global
+    generators are left as the caller had them. Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and
     :class:`NonFiniteError` (no checkpoint after the fault) on a NaN or inf.
     """
     validate(cfg)
@@ -304,12 +307,21 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
             if (covered := denormal_flush_coverage()) < 1:
                 log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
                     "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
+        numpy_state, python_state = np.random.get_state(), random.getstate()
+        wandb_service = os.environ.get("WANDB_SERVICE")  # wandb's service, if the caller had one running
+        device = torch.device(cfg.trainer.device)
+        cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
         try:
-            return _train(cfg, dataset, run_dir, resume=resume, log=log)
+            with torch.random.fork_rng(devices=cuda):  # the run seeds the global generators; the caller's come back
+                return _train(cfg, dataset, run_dir, resume=resume, log=log)
         finally:  # as the caller had them
             torch.set_num_threads(threads)
             if cfg.trainer.flush_denormal and not flushing:
                 torch.set_flush_denormal(False)  # this thread's setting
+            np.random.set_state(numpy_state)
+            random.setstate(python_state)
+            if cfg.logger.backend == "wandb" and wandb_service is None and "wandb" in sys.modules:
+                sys.modules["wandb"].teardown()  # finishes the run and stops the service it started
 
 
 def denormals_flushed() -> bool:
@@ -318,10 +330,6 @@ def denormals_flushed() -> bool:
 
 
 def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, resume: bool, log) -> dict:
-    import random
-
-    import numpy as np
-
     torch.manual_seed(cfg.trainer.seed)
     np.random.seed(cfg.trainer.seed)
     random.seed(cfg.trainer.seed)
@@ -373,8 +381,6 @@ def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *
 def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:
     """A run directory's config, dataset and loss with its newest readable (or best-evaluated)
     checkpoint loaded, and that checkpoint's path."""
-    import sys
-
     from torchrl_pql.config import from_dict
     from torchrl_pql.data import default_data_dir, load_dataset
 

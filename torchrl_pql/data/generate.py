@@ -25,6 +25,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pathlib
+import random
 from collections import defaultdict
 
 import numpy as np
@@ -179,11 +180,16 @@ def generate_dataset(
 
     bar = tqdm(total=total, desc=f"generate {env}", unit="ep", disable=not progress)
     results = []
-    if workers == 1:
-        _init_worker(env)
-        for task in tasks:
-            results.append(_episode(task))
-            bar.update()
+    if workers == 1:  # here: OGBench's oracles draw from numpy's global generator, which comes back as it was
+        numpy_state, python_state = np.random.get_state(), random.getstate()
+        try:
+            _init_worker(env)
+            for task in tasks:
+                results.append(_episode(task))
+                bar.update()
+        finally:
+            np.random.set_state(numpy_state)
+            random.setstate(python_state)
     else:
         with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(env,)) as pool:
             for result in pool.imap(_episode, tasks):
