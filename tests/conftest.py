@@ -1,5 +1,6 @@
 """Fixtures; helpers live in tests/helpers.py."""
 import os
+import pathlib
 
 import pytest
 import submitit  # noqa: F401  (see below)
@@ -66,6 +67,10 @@ def no_network(process_state_does_not_leak, monkeypatch):  # the state check out
     monkeypatch.setattr(socket.socket, "connect", connect)
     monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)
 
+
+# torch.compile's caches go to the checkout's pytest cache, not the user's global inductor cache
+# (kept between runs, so a second run compiles warm; a clean clone, as in CI, starts cold).
+os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", str(pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "torchinductor"))
 
 # Third-party modules that set environment variables when first imported (gymnasium-robotics imports
 # pygame's settings, SDL_AUDIODRIVER; jax sets TPU_SKIP_MDS_QUERY and TF_CPP_MIN_LOG_LEVEL): imported

@@ -95,3 +95,19 @@ def test_hydra_composes_the_whole_run():
     with initialize(version_base=None, config_path=None):
         cfg = compose(config_name="pql", overrides=["loss.jacobian_regularizer.weight=0.02", "trainer.steps=10"])
     assert cfg.loss.jacobian_regularizer.weight == 0.02 and cfg.trainer.steps == 10 and cfg.loss.variant == "pql"
+
+
+def test_the_documented_defaults_as_values():
+    """The README and the package docstring name these; config and constructor could change together
+    unnoticed by the test above."""
+    cfg, loss_defaults = PQLConfig(), defaults(PQLLoss.__init__)
+    regularizer, sampler = cfg.loss.jacobian_regularizer, cfg.loss.time_sampler
+    assert (cfg.loss.variant, cfg.loss.alpha, loss_defaults["alpha"], cfg.loss.num_qvalue_nets, cfg.loss.gamma) == ("pql", 10.0, 10.0, 2, 0.99)
+    assert (regularizer.weight, regularizer.num_probes, regularizer.estimator, regularizer.probe) == (0.015, None, "hutchinson", "gaussian")
+    assert (regularizer.time, regularizer.per_coordinate, regularizer.target, regularizer.time_power) == ("uniform", True, "velocity", 0.0)
+    assert (sampler.alpha, sampler.beta, sampler.weighting) == (3.0, None, "paper")
+    assert cfg.networks.hidden_sizes == [512] * 4 and cfg.networks.activation == "gelu"
+    assert (cfg.optim.name, cfg.optim.lr, cfg.data.batch_size, cfg.trainer.tau, cfg.trainer.steps) == ("adamw", 3e-4, 256, 0.005, 1_000_000)
+    assert (cfg.eval.episodes, cfg.eval.interval) == (50, 100_000)
+    penalty = JacobianRegularizer()
+    assert (penalty.weight, penalty.num_probes, penalty.penalty, penalty.per_coordinate) == (0.015, 1, "frobenius", True)

@@ -703,3 +703,18 @@ def test_truncated_d4rl_file_is_one_line(d4rl_file, tmp_path, monkeypatch):
     with pytest.raises(DatasetError, match=rf"the download of {D4RL_URL} failed \(OSError: .*truncated file") as info:
         load_dataset("d4rl:hopper-medium-replay-v2", data_dir=tmp_path)
     assert "\n" not in str(info.value) and not (tmp_path / "d4rl" / "hopper-medium-replay-v2").exists()
+
+
+def test_bad_data_through_the_cli_is_one_line_with_status_2(ogbench_file, tmp_path, capsys):
+    from torchrl_pql.cli import main
+
+    with np.load(ogbench_file) as file:
+        arrays = dict(file)
+    arrays["observations"][7, 3] = np.nan
+    bad = tmp_path / "cube-single-play-bad-v0.npz"
+    np.savez(bad, **arrays)
+    assert main(["info", str(bad)]) == 2
+    assert main(["train", str(bad), "--steps", "1", "--run-dir", str(tmp_path / "run"), "--data-dir", str(tmp_path)]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
+    assert len(errors) == 2 and all(f"{bad}: key 'observations' has 1 non-finite values (NaN or inf) in rows [7]" in e for e in errors), errors
+    assert not (tmp_path / "run").exists()  # nothing written

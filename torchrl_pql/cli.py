@@ -21,13 +21,13 @@ import dataclasses
 import datetime
 import json
 import pathlib
-import re
 import sys
 
 from torchrl_pql.config import PQLConfig, apply, leaves
 from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
 from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES
+from torchrl_pql.rundir import slug
 from torchrl_pql.sweep import CLUSTERS
 
 
@@ -162,14 +162,10 @@ def _data_dir(value: str | None) -> pathlib.Path:
     return path
 
 
-def _slug(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9]+", "-", name.split(":", 1)[-1]).strip("-")
-
-
 def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, resume: bool) -> str:
     if cfg.trainer.run_dir:
         return cfg.trainer.run_dir
-    prefix = f"{_slug(dataset_name)}-{cfg.loss.variant}-seed{cfg.trainer.seed}"
+    prefix = f"{slug(dataset_name.split(':', 1)[-1])}-{cfg.loss.variant}-seed{cfg.trainer.seed}"
     runs = data_dir / "runs"
     if resume:  # the newest of the matching runs that has a checkpoint (a run that failed before one is no run)
         previous = [p for p in sorted(runs.glob(prefix + "-2*")) if any((p / "checkpoints").glob("checkpoint-*"))]

@@ -19,12 +19,19 @@ import fcntl
 import json
 import os
 import pathlib
+import re
 import shutil
 import socket
 
 from torchrl_pql.checkpoints import ResumeMismatch
 
 LOCK = ".lock"
+
+
+def slug(text: str) -> str:
+    """``text`` as one path component: runs of other characters than letters, digits and ``.=_-``
+    become one ``-`` (run directories of ``train`` and of sweeps, sweeps' result files)."""
+    return re.sub(r"[^A-Za-z0-9.=_-]+", "-", text).strip("-")
 
 
 class RunDirBusy(RuntimeError):

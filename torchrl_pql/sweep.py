@@ -31,6 +31,8 @@ import time
 
 import submitit
 
+from torchrl_pql.rundir import slug
+
 CLUSTERS = ("local", "slurm", "debug")
 
 
@@ -54,10 +56,6 @@ def parse_grid(axes: list[str]) -> dict[str, list[str]]:
 def dataset_label(dataset: str) -> str:
     """A dataset file is named relative to the data directory: no machine's path goes into results."""
     return dataset if ":" in dataset else f"$TORCHRL_PQL_DATA/ogbench/{pathlib.Path(dataset).name}"
-
-
-def slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9.=_-]+", "-", text).strip("-")
 
 
 @dataclasses.dataclass(frozen=True)
