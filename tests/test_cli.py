@@ -351,3 +351,33 @@ def test_a_run_trained_from_a_relative_path_evaluates_from_anywhere(data_dir, tm
     capsys.readouterr()
     assert main(["eval", str(run), "--episodes", "1"]) == 0
     assert json.loads(capsys.readouterr().out)["step"] == 2
+
+
+def test_load_policy_rolls_out_what_eval_evaluates(data_dir, tmp_path, capsys):
+    import torch
+
+    import torchrl_pql
+
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    run = tmp_path / "run"
+    assert main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "4",
+                 "--eval-episodes", "0"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "1", "--seed", "3", "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    policy, env = torchrl_pql.load_policy(run, seed=3, return_env=True)
+    before = torch.random.get_rng_state()
+    with torch.no_grad():
+        episode = env.rollout(1000, policy)  # a torchrl rollout, in the environment's own action bounds
+    assert torch.equal(torch.random.get_rng_state(), before)  # the policy's noise has its own generator
+    assert episode.shape[0] == result["episode_length"] == 200
+    assert episode["next", "reward"].sum().item() == pytest.approx(result["return"], abs=1e-4)
+    assert 100.0 * episode["next", "success"][-1].item() == result["success"]
+    env.close()
+    # (an untrained policy scores 0% and -200 whatever it does:) the rollout itself is the seed's
+    for seed, same in ((3, True), (4, False)):
+        again_policy, again_env = torchrl_pql.load_policy(run, seed=seed, return_env=True)
+        with torch.no_grad():
+            again = again_env.rollout(1000, again_policy)
+        assert torch.equal(again["action"], episode["action"]) is same
+        again_env.close()

@@ -36,6 +36,11 @@ make_update(loss, optimizer, target_updater, *, compile=True, mode="default", cu
     one function for the loss, its backward, the optimizer step and the target update, compiled
     whole; it never reads a tensor on the host (``check()`` names a non-finite step)
 
+load_policy(run_dir, *, best=False, seed=0, data_dir=None, return_env=False)
+    a run's trained one-step policy as its evaluation runs it (a ``TensorDictModule``, actions in
+    [-1, 1]); with ``return_env`` also the dataset's torchrl env, whose ``ActionScaling`` maps them
+    to the environment's bounds: ``policy, env = load_policy(run, return_env=True); env.rollout(1000, policy)``
+
 torchrl_pql.sweep, torchrl_pql.study, torchrl_pql.diagnostics
     submitit sweeps; rliable aggregation (IQM, CIs, profiles); the flow's Jacobian over t, path
     straightness, noise sensitivity
@@ -45,6 +50,7 @@ from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.time_sampler import BetaTimeSampler
 from torchrl_pql.update import make_update
+from torchrl_pql.trainer import load_policy
 from torchrl_pql.data import OGBenchExperienceReplay, register as _register_datasets
 
 _register_datasets()  # torchrl.data.datasets.load_dataset("ogbench:<name>")
@@ -57,6 +63,7 @@ __all__ = [
     "OGBenchExperienceReplay",
     "PQLLoss",
     "VARIANTS",
+    "load_policy",
     "make_pql_networks",
     "make_update",
 ]

@@ -406,6 +406,30 @@ def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, 
     return cfg, dataset, loss, path
 
 
+def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, return_env: bool = False):
+    """A run's trained one-step policy, as its evaluation runs it: a ``TensorDictModule``
+    (:class:`~torchrl_pql.evaluate.EvalPolicy`) reading ``"observation"`` and writing ``"action"``
+    in [-1, 1], with fresh N(0, I) noise per step from its own generator seeded ``seed`` (so a
+    rollout is reproducible and leaves torch's global generator alone).
+
+    With ``return_env=True`` it returns ``(policy, env)``: the dataset's environment as a torchrl
+    env seeded ``seed``, whose torchrl ``ActionScaling`` maps the policy's actions to the
+    environment's own bounds (``env.rollout(1000, policy)`` runs one episode; the environment
+    ends it at its step limit). ``best`` takes the best-evaluated checkpoint instead of the newest.
+
+        >>> policy, env = torchrl_pql.load_policy("runs/a", return_env=True)  # doctest: +SKIP
+        >>> episode = env.rollout(1000, policy)                                # doctest: +SKIP
+        >>> episode["next", "success"][-1]                                      # doctest: +SKIP
+    """
+    from torchrl_pql.evaluate import EvalPolicy
+
+    _, dataset, loss, _ = load_run(run_dir, best=best, data_dir=data_dir)
+    policy = EvalPolicy(loss.actor_network, seed=seed).eval()
+    if not return_env:
+        return policy
+    return policy, make_torchrl_env(dataset, seed=seed)[0]
+
+
 def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None, progress: bool = False) -> dict:
     """Evaluates a run directory's newest readable (or best-evaluated) checkpoint on the
     dataset's environment; returns the checkpoint's name and step with the scores."""
@@ -416,4 +440,4 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
 
 
-__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]
+__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "load_policy", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]
