@@ -50,12 +50,20 @@ from torchrl_pql.loss import PQLLoss, VARIANTS
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.time_sampler import BetaTimeSampler
 from torchrl_pql.update import make_update
-from torchrl_pql.trainer import load_policy
 from torchrl_pql.data import OGBenchExperienceReplay, register as _register_datasets
 
 _register_datasets()  # torchrl.data.datasets.load_dataset("ogbench:<name>")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # load_policy lives with the trainer, which ``import torchrl_pql`` does not import (0.7 s)
+    if name == "load_policy":
+        from torchrl_pql.trainer import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'torchrl_pql' has no attribute {name!r}")
 
 __all__ = [
     "BetaTimeSampler",
