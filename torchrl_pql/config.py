@@ -43,16 +43,19 @@ EVAL_MODES = ("sync", "async")
 MODULES = ("flow_policy", "actor_network", "qvalue_network")  # PQLLossConfig's fields given at build time
 
 
-def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = (), free_on_resume: bool = False):
+def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = (), free_on_resume: bool = False,
+        neutral: bool = False):
     """A config field with its help, its allowed values and its command-line flag(s).
 
     ``flag`` is the short ``--flag`` users type (default: the field name); the
     dotted path always works as an override. Mutable defaults are copied.
     ``free_on_resume``: a ``--resume`` may change it (the budget, evaluation, logging, device and
     speed settings); any other field must equal the run's (``torchrl_pql.rundir.check_resume``).
+    ``neutral``: it changes no result either (speed, logging, places), so a sweep's stored result
+    stands whatever its value (``torchrl_pql.sweep.NEUTRAL``); neutral fields are free on resume.
     """
     metadata = {"help": help, "choices": tuple(choices) if choices else None, "flag": flag, "aliases": aliases,
-                "free_on_resume": free_on_resume}
+                "free_on_resume": free_on_resume or neutral, "neutral": neutral}
     if isinstance(default, list):
         return field(default_factory=lambda: list(default), metadata=metadata)
     return field(default=default, metadata=metadata)
@@ -126,7 +129,7 @@ class DataConfig:
     dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path")
     task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
     batch_size: int = arg(256, "transitions per gradient step")
-    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)", free_on_resume=True)
+    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)", neutral=True)
     balanced_sampling: bool = arg(False, "online phase: half of each batch offline, half online (FQL's balanced_sampling); "
                                   "off: uniform over offline plus online transitions")
     anneal_steps: int = arg(0, "balanced sampling: the offline half decays linearly to 0 over this many online steps "
@@ -140,16 +143,17 @@ class EvalConfig:
     interval: int = arg(100_000, "gradient steps between evaluations", flag="eval-interval", free_on_resume=True)
     episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes", free_on_resume=True)
     mode: str = arg("sync", "sync pauses training; async evaluates in a thread while training goes on",
-                    choices=EVAL_MODES, flag="eval-mode", free_on_resume=True)
+                    choices=EVAL_MODES, flag="eval-mode", neutral=True)
 
 
 @dataclass
 class LoggerConfig:
     """Scalars (torchrl loggers), the progress bar and ``metrics.json``."""
 
-    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger", free_on_resume=True)
-    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval", free_on_resume=True)
-    progress: bool = arg(True, "show a progress bar", free_on_resume=True)
+    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger",
+                       neutral=True)
+    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval", neutral=True)
+    progress: bool = arg(True, "show a progress bar", neutral=True)
 
 
 @dataclass
@@ -160,18 +164,19 @@ class TrainerConfig:
     online_steps: int = arg(0, "then online fine-tuning: environment steps through a torchrl collector, "
                             "one gradient step each (FQL's online_steps; 0: offline only)", free_on_resume=True)
     seed: int = arg(0, "seed of torch, NumPy and Python")
-    device: str = arg("cpu", "torch device", free_on_resume=True)
+    device: str = arg("cpu", "torch device", neutral=True)
     tau: float = arg(0.005, "target critic Polyak rate")
-    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints", free_on_resume=True)
-    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)", free_on_resume=True)
-    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go", free_on_resume=True)
-    threads: Optional[int] = arg(None, "torch CPU threads", free_on_resume=True)
-    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)", free_on_resume=True)
+    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints", neutral=True)
+    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)", neutral=True)
+    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go", neutral=True)
+    threads: Optional[int] = arg(None, "torch CPU threads", neutral=True)
+    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)", neutral=True)
     compile_scope: str = arg("update", "what is compiled: the whole update function (TorchRL's recipes) or the loss forward alone",
-                             choices=SCOPES, free_on_resume=True)
-    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES, free_on_resume=True)
-    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)", free_on_resume=True)
-    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)", free_on_resume=True)
+                             choices=SCOPES, neutral=True)
+    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES,
+                            neutral=True)
+    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)", neutral=True)
+    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)", neutral=True)
 
 
 @dataclass

@@ -31,6 +31,7 @@ import time
 
 import submitit
 
+from torchrl_pql.config import leaves
 from torchrl_pql.rundir import slug
 
 CLUSTERS = ("local", "slurm", "debug")
@@ -92,11 +93,7 @@ def make_runs(datasets: list[str], variants: list[str], seeds: list[int], grid: 
 
 # Settings that change how fast or where a run goes, not what it learns: a stored result stays the
 # run's when only these differ (the budget, evaluation and every other key do not).
-NEUTRAL = frozenset({
-    "trainer.threads", "trainer.compile", "trainer.compile_mode", "trainer.compile_scope", "trainer.cudagraphs",
-    "trainer.flush_denormal", "trainer.device", "trainer.run_dir", "trainer.keep_last", "trainer.checkpoint_interval",
-    "data.data_dir", "logger.backend", "logger.interval", "logger.progress", "eval.mode",
-})
+NEUTRAL = frozenset(path for path, f in leaves() if f.metadata["neutral"])  # speed, logging and places (config.arg)
 
 
 def settings(overrides) -> dict[str, str]:
