@@ -57,13 +57,16 @@ def test_uniform_sampler_is_uniform():
     torch.testing.assert_close(sampler.weight(t), t / (1 - t))
 
 
-def test_seeded_and_dtype_device():
+def test_seeded_and_dtype():  # (a device is passed through as torch's samplers take it; the GPU check covers CUDA)
     sampler = BetaTimeSampler(3.0)
     torch.manual_seed(3)
     a = sampler.sample((5, 1), dtype=torch.float64)
     torch.manual_seed(3)
     b = sampler.sample((5, 1), dtype=torch.float64)
-    assert torch.equal(a[0], b[0]) and a[0].dtype == torch.float64 and a[0].shape == (5, 1)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert a[0].dtype == a[1].dtype == torch.float64 and a[0].shape == a[1].shape == (5, 1)
+    torch.manual_seed(4)
+    assert not torch.equal(sampler.sample((5, 1), dtype=torch.float64)[0], a[0])  # the seed decides
 
 
 def test_tensordict_interface():

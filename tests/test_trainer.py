@@ -117,12 +117,15 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("weight", [0.015, 1.0, 10.0])
-def test_large_jacobian_weights_stay_finite(tmp_path, weight):
-    metrics = train(config(tmp_path, steps=300, jacobian_weight=weight, log_interval=50, lr=1e-3), synthetic_dataset())
-    for row in metrics["train"]:
-        assert all(math.isfinite(v) for v in row.values()), row
-    assert metrics["train"][-1]["jacobian_norm_sq"] < metrics["train"][0]["jacobian_norm_sq"] or weight == 0.015
+def test_large_jacobian_weights_stay_finite_and_shrink_the_jacobian(tmp_path):
+    final = {}
+    for weight in (0.015, 1.0, 10.0):
+        metrics = train(config(tmp_path / str(weight), steps=300, jacobian_weight=weight, log_interval=50, lr=1e-3),
+                        synthetic_dataset())
+        for row in metrics["train"]:
+            assert all(math.isfinite(v) for v in row.values()), (weight, row)
+        final[weight] = metrics["train"][-1]["jacobian_norm_sq"]
+    assert final[0.015] > final[1.0] > final[10.0], final  # the larger lambda, the smaller ||J||^2 after the same steps
 
 
 def test_unknown_compile_mode_is_named(tmp_path):
