@@ -186,3 +186,48 @@ def test_a_resume_at_the_last_step_evaluates_it_when_its_checkpoint_has_no_resul
     assert run(resume=False) == ([3, 6], [3, 6])
     evaluated, rows = run(resume=True)
     assert rows == [3, 6] and evaluated == [6]
+
+
+class SlowEvaluator(LateEvaluator):
+    """Its last result takes longer than one ``wait`` timeout: the first wait returns nothing."""
+
+    def __init__(self, last_step):
+        super().__init__(last_step)
+        self.late = 0
+
+    def wait(self, timeout=None):
+        if self.result["eval/step"] == self.last_step and not self.late:
+            self.late += 1
+            return None  # still running
+        return super().wait(timeout)
+
+    def evaluate(self, weights=None, step=None):
+        assert not self.pending, "a blocking evaluation while the asynchronous one still runs"
+        return super().evaluate(weights, step)
+
+
+def test_the_last_asynchronous_evaluation_is_waited_for_however_long_it_takes(tmp_path):
+    data = synthetic_dataset()
+    trainer = make_trainer(config(tmp_path, steps=6), data)
+    evaluator, messages = SlowEvaluator(last_step=6), []
+    StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data, history=trainer.train_log.history,
+                      log=messages.append, wait_at_end_timeout=0.01).register(trainer)
+    trainer.train()
+    assert evaluator.steps == [3, 6] and evaluator.late == 1  # no second evaluation of step 6 beside the first
+    assert [r["step"] for r in trainer.train_log.history["eval"]] == [3, 6]
+    assert "waiting for the evaluation of step 6" in messages
+
+
+def test_a_pql_trainer_without_a_rotation_is_made(tmp_path):
+    from torchrl.checkpoint import Checkpoint
+
+    data = synthetic_dataset()
+    built = make_trainer(config(tmp_path, steps=2), data)
+    kwargs = dict(update=built.optimization_stepper.update, train_log=built.train_log, loss_module=built.loss_module,
+                  optimizer=built.optimizer, replay_buffer=built.replay_buffer, offline_steps=2, batch_size=32,
+                  target_net_updater=built.target_net_updater.updater, enable_logging=False)
+    from torchrl_pql.trainer import PQLTrainer
+
+    assert PQLTrainer(**kwargs).checkpoint_metadata is None  # torchrl takes metadata only with a rotation
+    with_rotation = PQLTrainer(**kwargs, checkpoint=Checkpoint(), checkpoint_rotation=built.checkpoint_rotation)
+    assert with_rotation.checkpoint_metadata is PQLTrainer.step_and_score

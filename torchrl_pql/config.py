@@ -216,7 +216,7 @@ def apply(cfg: PQLConfig, *changes: dict[str, Any] | list[str]) -> PQLConfig:
         for change in changes:
             if isinstance(change, dict):
                 for key, value in change.items():
-                    OmegaConf.update(merged, key, value, merge=False)
+                    OmegaConf.update(merged, key, value, merge=True)  # a section's dict merges; a list is replaced
             else:
                 merged = OmegaConf.merge(merged, OmegaConf.from_dotlist(list(change)))
         result = OmegaConf.to_object(merged)

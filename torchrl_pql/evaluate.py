@@ -162,11 +162,10 @@ def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int
     progress bar of finished episodes if ``progress``."""
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=episodes, desc="eval", unit="ep", disable=not progress, dynamic_ncols=True)
-    evaluator = make_evaluator(dataset, actor_network, episodes=episodes, seed=seed,
-                               on_episode_end=lambda: bar.update(1) if bar.n < episodes else None)
-    try:
-        return scores(evaluator.evaluate(Evaluator.extract_weights(actor_network)), dataset)
-    finally:
-        evaluator.shutdown()
-        bar.close()
+    with tqdm(total=episodes, desc="eval", unit="ep", disable=not progress, dynamic_ncols=True) as bar:
+        evaluator = make_evaluator(dataset, actor_network, episodes=episodes, seed=seed,
+                                   on_episode_end=lambda: bar.update(1) if bar.n < episodes else None)
+        try:
+            return scores(evaluator.evaluate(Evaluator.extract_weights(actor_network)), dataset)
+        finally:
+            evaluator.shutdown()

@@ -187,11 +187,19 @@ class StepEvaluatorHook(TrainerHookBase):
         self.next_due = (self.trainer.completed_steps // self.every_steps + 1) * self.every_steps
 
     def shutdown(self) -> None:
+        # stop_reason is PQLTrainer's; another torchrl trainer keeps it private
+        stopped = getattr(self.trainer, "stop_reason", None) is not None or getattr(self.trainer, "_stop_training", False)
         try:
-            if self.trainer.stop_reason is None:
+            if not stopped:
                 self.poll()
-                while self.awaiting and (result := self.evaluator.wait(timeout=self.wait_at_end_timeout)) is not None:
-                    self.log_result(result)
+                while self.awaiting:  # an evaluation still running: its result, however long it takes
+                    result = self.evaluator.wait(timeout=self.wait_at_end_timeout)
+                    if result is not None:
+                        self.log_result(result)
+                    elif not self.evaluator.pending:
+                        break  # nothing runs any more, and no result came
+                    else:
+                        self.log(f"waiting for the evaluation of step {self.last_triggered}")
                 if self.last_triggered != self.trainer.completed_steps:  # skipped while another one ran
                     self.evaluate_now(self.trainer.completed_steps)
         finally:

@@ -113,8 +113,9 @@ class PQLTrainer(OfflineToOnlineTrainer):
     def __init__(self, *, update: Update, train_log: TrainLog, evaluation: StepEvaluatorHook | None = None,
                  compile_warm_up: bool = False, log=print, **kwargs) -> None:
         target = kwargs.pop("target_net_updater")
-        super().__init__(target_net_updater=TargetUpdatedInStep(target), checkpoint_metadata=PQLTrainer.step_and_score,
-                         **kwargs)
+        if kwargs.get("checkpoint_rotation") is not None:  # torchrl takes metadata only with a rotation
+            kwargs.setdefault("checkpoint_metadata", PQLTrainer.step_and_score)
+        super().__init__(target_net_updater=TargetUpdatedInStep(target), **kwargs)
         self.stop_reason: str | None = None
         self.train_log, self.evaluation = train_log, evaluation
         total = kwargs.get("offline_steps", 0) + kwargs.get("total_frames", 0)
@@ -299,6 +300,8 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
         elif (existing := BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=1).latest()) is not None:
             raise RunExists(f"run directory {run_dir} holds a run ({existing.name}): continue it with --resume, "
                             "or train in another --run-dir")
+        device = torch.device(cfg.trainer.device)
+        cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
         threads, flushing = torch.get_num_threads(), denormals_flushed()
         if cfg.trainer.threads:
             torch.set_num_threads(cfg.trainer.threads)
@@ -309,8 +312,6 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
                     "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
         numpy_state, python_state = np.random.get_state(), random.getstate()
         wandb_service = os.environ.get("WANDB_SERVICE")  # wandb's service, if the caller had one running
-        device = torch.device(cfg.trainer.device)
-        cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
         try:
             with torch.random.fork_rng(devices=cuda):  # the run seeds the global generators; the caller's come back
                 return _train(cfg, dataset, run_dir, resume=resume, log=log)
