@@ -1,5 +1,6 @@
 """End to end through the console script: generate -> train -> eval -> resume, on tiny data."""
 import json
+import pathlib
 import signal
 import subprocess
 import sys
@@ -20,6 +21,15 @@ def data_dir(tmp_path_factory):
     path = tmp_path_factory.mktemp("cli-data")
     assert main(["generate", "cube-single", "--episodes", "2", "--workers", "1", "--data-dir", str(path), "--no-progress"]) == 0
     return path
+
+
+@pytest.fixture(scope="module")
+def tiny_run(data_dir, tmp_path_factory):
+    """A 4-step run on the 2-episode data, no evaluation: for the commands that read a trained run."""
+    run = tmp_path_factory.mktemp("tiny") / "run"
+    assert main(["train", str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), "--data-dir", str(data_dir),
+                 "--run-dir", str(run), *TINY, "--steps", "4", "--eval-episodes", "0"]) == 0
+    return run
 
 
 def test_ogbench_generate_train_eval_resume(data_dir, tmp_path, capsys):
@@ -220,15 +230,11 @@ def test_a_signal_checkpoints_and_exits_130(data_dir, tmp_path, sig):
     assert len(checkpoints) == 1 and int(checkpoints[0].name.split("-")[1]) > 0
 
 
-def test_diagnose_a_trained_run(data_dir, tmp_path, capsys):
-    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
-    run = tmp_path / "run"
-    assert main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "2",
-                 "--eval-episodes", "0"]) == 0
+def test_diagnose_a_trained_run(tiny_run, data_dir, tmp_path, capsys):
     capsys.readouterr()
-    assert main(["diagnose", str(run), "--batch", "64", "--out", str(tmp_path / "flow"), "--data-dir", str(data_dir)]) == 0
+    assert main(["diagnose", str(tiny_run), "--batch", "64", "--out", str(tmp_path / "flow"), "--data-dir", str(data_dir)]) == 0
     out = capsys.readouterr().out
-    assert "| run | pql | 0.015 | 2 |" in out
+    assert "| run | pql | 0.015 | 4 |" in out
     assert "- noise sensitivity: E||d action / d noise||²_F" in out  # the columns explained below the table
     assert "- straightness:" in (tmp_path / "flow.md").read_text()
     result = json.loads((tmp_path / "flow.json").read_text())[0]
@@ -353,15 +359,12 @@ def test_a_run_trained_from_a_relative_path_evaluates_from_anywhere(data_dir, tm
     assert json.loads(capsys.readouterr().out)["step"] == 2
 
 
-def test_load_policy_rolls_out_what_eval_evaluates(data_dir, tmp_path, capsys):
+def test_load_policy_rolls_out_what_eval_evaluates(tiny_run, capsys):
     import torch
 
     import torchrl_pql
 
-    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
-    run = tmp_path / "run"
-    assert main(["train", str(npz), "--data-dir", str(data_dir), "--run-dir", str(run), *TINY, "--steps", "4",
-                 "--eval-episodes", "0"]) == 0
+    run = tiny_run
     capsys.readouterr()
     assert main(["eval", str(run), "--episodes", "1", "--seed", "3", "--no-progress"]) == 0
     result = json.loads(capsys.readouterr().out)
@@ -381,3 +384,60 @@ def test_load_policy_rolls_out_what_eval_evaluates(data_dir, tmp_path, capsys):
             again = again_env.rollout(1000, again_policy)
         assert torch.equal(again["action"], episode["action"]) is same
         again_env.close()
+
+
+def _frames(path):
+    import imageio.v2 as imageio
+
+    return imageio.mimread(path, memtest=False)
+
+
+def test_eval_video_renders_each_episode_into_a_file_named_by_its_outcome(tiny_run, tmp_path, capsys, monkeypatch):
+    from torchrl_pql._compat import RenderError, headless_mujoco_gl
+
+    try:
+        backend = headless_mujoco_gl()
+    except RenderError as err:
+        pytest.skip(f"no OpenGL backend for MuJoCo here: {err}")
+    capsys.readouterr()
+    assert main(["eval", str(tiny_run), "--episodes", "1", "--seed", "3", "--no-progress"]) == 0
+    scored = json.loads(capsys.readouterr().out)
+    assert main(["eval", str(tiny_run), "--episodes", "0", "--seed", "3", "--no-progress", "--video",
+                 "--video-episodes", "2", "--video-size", "32"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert "success" not in result  # --episodes 0: videos only
+    names = sorted(pathlib.Path(p).name for p in result["videos"])
+    # an untrained policy fails and is charged -1 a step: 200 steps, the first episode as eval's on the same seed
+    assert names == ["episode-0_success-0_return-200.0.mp4", "episode-1_success-0_return-200.0.mp4"], backend
+    assert scored["success"] == 0.0 and scored["return"] == -200.0
+    for path in result["videos"]:
+        assert pathlib.Path(path).parent == tiny_run / "videos"
+        frames = _frames(path)
+        assert len(frames) == 201 and frames[0].shape == (32, 32, 3)  # the reset's frame and one per step
+        assert frames[0].std() > 10 and (frames[0] != frames[-1]).any()  # a scene, and the arm moved
+    # no mp4 encoder: gifs, said once
+    import importlib.util
+
+    from torchrl_pql import video
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(video.importlib.util, "find_spec", lambda name, *a: None if name == "imageio_ffmpeg" else real(name, *a))
+    assert main(["eval", str(tiny_run), "--episodes", "0", "--no-progress", "--video", str(tmp_path / "gifs"),
+                 "--video-episodes", "1", "--video-size", "32"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.count("no mp4 encoder installed") == 1
+    (gif,) = json.loads(captured.out)["videos"]
+    assert gif.endswith(".gif") and pathlib.Path(gif).parent == tmp_path / "gifs"
+    from PIL import Image
+
+    assert Image.open(gif).n_frames == 201
+
+
+def test_eval_video_without_a_gl_backend_is_one_line_naming_what_was_tried(tiny_run, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "nonesuch")
+    capsys.readouterr()
+    assert main(["eval", str(tiny_run), "--episodes", "0", "--no-progress", "--video", str(tmp_path / "v")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("torchrl-pql: error: cannot render: no MuJoCo OpenGL backend works here (MUJOCO_GL tried: nonesuch (")
+    assert "install EGL (libegl1) or OSMesa (libosmesa6)" in err
+    assert not (tmp_path / "v").exists()

@@ -15,15 +15,30 @@ def minari_dataset(tmp_path, monkeypatch):
     return create_minari_dataset(tmp_path / "datasets", "pqltest/pendulum/random-v0", episodes=3, steps=40), tmp_path
 
 
-def test_torchrl_015_minari_bug_is_real(minari_dataset, tmp_path):
-    """The bug our loader repairs: torchrl 0.15's MinariExperienceReplay stores zeros."""
+def test_torchrl_015_minari_bug_is_real_and_the_repair_mends_it(minari_dataset, tmp_path):
+    """The bug our loader repairs: torchrl 0.15's MinariExperienceReplay stores zeros; and on that
+    very replay, repair_minari_storage writes Minari's own episodes (read by the loader's
+    _minari_arrays) into its storage, where torchrl's own indexing then reads them back."""
+    import minari
     from torchrl.data.datasets import MinariExperienceReplay
+
+    from torchrl_pql._compat import repair_minari_storage
+    from torchrl_pql.data.minari import _minari_arrays
 
     replay = MinariExperienceReplay(
         "pqltest/pendulum/random-v0", batch_size=1, root=str(tmp_path), load_from_local_minari=True
     )
     assert len(replay) == 120
     assert (replay[:]["observation"] == 0).all() and (replay[:]["action"] == 0).all()
+    expected, _ = _minari_arrays(minari.load_dataset("pqltest/pendulum/random-v0"))
+    episodes = sorted(minari_dataset[0].iterate_episodes(), key=lambda e: e.id)
+    np.testing.assert_array_equal(expected["action"], np.concatenate([e.actions for e in episodes]))  # Minari's, by hand
+    assert np.abs(expected[("observation",)]).sum() > 0
+    stored = repair_minari_storage(replay, expected)
+    assert stored is not None
+    for key, value in expected.items():
+        np.testing.assert_array_equal(replay[:].get(key).numpy().astype(value.dtype).reshape(value.shape), value, err_msg=str(key))
+    np.testing.assert_array_equal(replay[:]["next", "done"].numpy(), (expected[("next", "terminated")] | expected[("next", "truncated")]))
 
 
 def test_repair_minari_storage_writes_nothing_where_torchrl_is_right(minari_dataset, tmp_path):
@@ -110,3 +125,34 @@ def test_quiet_hub_retries_restores_the_level():
     with quiet_hub_retries():
         assert hub_logging.get_verbosity() == hub_logging.ERROR
     assert hub_logging.get_verbosity() == level
+
+
+def test_headless_mujoco_gl_makes_mujocos_renderer_draw_without_a_display(monkeypatch):
+    import mujoco
+    from mujoco.rendering.classic import gl_context
+
+    from torchrl_pql._compat import RenderError, headless_mujoco_gl
+
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><light pos='0 0 3'/><geom size='0.2'/></worldbody></mujoco>")
+    monkeypatch.setattr(gl_context, "GLContext", gl_context.GLContext)  # what MuJoCo picked at import comes back
+    if not os.environ.get("MUJOCO_GL"):  # MuJoCo alone picks GLFW, which needs a display (without one, a Renderer aborts)
+        assert gl_context.GLContext.__module__ == "mujoco.glfw"
+    try:
+        headless_mujoco_gl()
+    except RenderError as err:
+        pytest.skip(f"no OpenGL backend for MuJoCo here: {err}")
+    renderer = mujoco.Renderer(model, 16, 16)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)  # the geoms' poses
+    renderer.update_scene(data)
+    frame = renderer.render()
+    renderer.close()
+    assert frame.shape == (16, 16, 3) and frame.std() > 0  # the sphere against the background
+
+
+def test_headless_mujoco_gl_names_each_backend_tried(monkeypatch):
+    from torchrl_pql._compat import RenderError, headless_mujoco_gl
+
+    monkeypatch.setenv("MUJOCO_GL", "nonesuch")
+    with pytest.raises(RenderError, match=r"MUJOCO_GL tried: nonesuch \(No module named 'mujoco.nonesuch'\)\); install EGL"):
+        headless_mujoco_gl()

@@ -9,11 +9,13 @@ patch stops working or stops being needed.
 - :class:`CheckedD4RLExperienceReplay`: torchrl's D4RL reader has no hook before it processes a
   file's contents (we check them there);
 - :func:`environment_restored`: torchrl's D4RL download leaves ``D4RL_DATASET_DIR`` set;
-- :func:`quiet_hub_retries`: huggingface_hub warns on every retry of a failed download.
+- :func:`quiet_hub_retries`: huggingface_hub warns on every retry of a failed download;
+- :func:`headless_mujoco_gl`: MuJoCo picks its OpenGL backend once, when first imported.
 """
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import types
 from collections.abc import Callable
@@ -132,3 +134,39 @@ def quiet_hub_retries():
         yield
     finally:
         hub_logging.set_verbosity(level)
+
+
+GL_BACKENDS = ("egl", "osmesa", "glfw")  # headless first, as MuJoCo documents them
+
+
+class RenderError(RuntimeError):
+    """No way to draw frames here (one line: what was tried, what to install)."""
+
+
+def headless_mujoco_gl() -> str:
+    """Makes ``mujoco.Renderer`` draw through a backend that works here: ``MUJOCO_GL``'s if set,
+    else the first of :data:`GL_BACKENDS` that creates a context; returns its name. MuJoCo reads
+    ``MUJOCO_GL`` once, at its first import (made by torchrl_pql's own imports, with none set: GLFW,
+    which needs a display), so the context class is set on its ``gl_context`` module, which
+    ``Renderer`` reads when built. Raises :class:`RenderError` naming each value tried and why it failed.
+    Upstream: none (MuJoCo's choice); the patch checks that ``gl_context.GLContext`` is still there."""
+    from mujoco.rendering.classic import gl_context
+
+    platform = os.environ.get("PYOPENGL_PLATFORM")
+    tried = []
+    for name in [os.environ["MUJOCO_GL"].lower()] if os.environ.get("MUJOCO_GL") else GL_BACKENDS:
+        try:
+            context_class = importlib.import_module(f"mujoco.{name}").GLContext
+            context_class(1, 1).free()
+        except Exception as err:  # an ImportError, a missing library, no display: the next one
+            tried.append(f"{name} ({str(err).splitlines()[0] if str(err) else type(err).__name__})")
+            continue
+        finally:  # mujoco.egl / .osmesa set it for PyOpenGL, which has read it by now
+            if platform is None:
+                os.environ.pop("PYOPENGL_PLATFORM", None)
+        if not hasattr(gl_context, "GLContext"):
+            raise RuntimeError("mujoco.rendering.classic.gl_context has no GLContext: this MuJoCo picks its backend elsewhere")
+        gl_context.GLContext = context_class
+        return name
+    raise RenderError(f"cannot render: no MuJoCo OpenGL backend works here (MUJOCO_GL tried: {'; '.join(tried)}); "
+                       "install EGL (libegl1) or OSMesa (libosmesa6), or set MUJOCO_GL to one that works")

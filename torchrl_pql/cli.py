@@ -23,6 +23,7 @@ import json
 import pathlib
 import sys
 
+from torchrl_pql._compat import RenderError
 from torchrl_pql.config import PQLConfig, apply, leaves
 from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
 from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
@@ -105,11 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = commands.add_parser("eval", help="evaluate a run's newest (or best) checkpoint")
     evaluate.add_argument("run_dir")
-    evaluate.add_argument("--episodes", type=int, default=50, help="evaluation episodes")
+    evaluate.add_argument("--episodes", type=int, default=50, help="evaluation episodes (0: none, with --video)")
     evaluate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation environment")
     evaluate.add_argument("--best", action="store_true", help="the checkpoint with the best evaluation instead of the newest")
     evaluate.add_argument("--data-dir", help="where the run's dataset is (default: the run's own)")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
+    evaluate.add_argument("--video", nargs="?", const="", metavar="DIR",
+                          help="also render episodes into DIR (default: the run's videos/), one mp4 each (gif without "
+                               "torchrl_pql[video]), named with its success and return")
+    evaluate.add_argument("--video-episodes", type=int, default=4, help="episodes to render (with --video)")
+    evaluate.add_argument("--video-size", type=int, default=160, help="frame width and height in pixels (with --video)")
 
     generate = commands.add_parser("generate", help="regenerate an OGBench manipulation play dataset")
     generate.add_argument("env", choices=ENVS)
@@ -201,8 +207,13 @@ def cmd_eval(args) -> int:
 
     run_dir = pathlib.Path(args.run_dir)
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
+    if args.episodes < 0 or (args.episodes == 0 and args.video is None) or args.video_episodes < 1:
+        raise ValueError(f"eval: --episodes must be >= 1 (or 0 with --video) and --video-episodes >= 1, "
+                         f"got {args.episodes} and {args.video_episodes}")
+    video_dir = None if args.video is None else pathlib.Path(args.video or run_dir / "videos")
     result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, video_dir=video_dir, video_episodes=args.video_episodes,
+                          video_size=args.video_size)
     print(json.dumps({"run": str(run_dir), **result}, indent=2))
     return 0
 
@@ -334,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as err:
         print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
         return 130
-    except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, ValueError, OSError) as err:
+    except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, RenderError, ValueError, OSError) as err:
         print(f"torchrl-pql: error: {err}", file=sys.stderr)
         return 2
     finally:

@@ -4,6 +4,7 @@ environment as a TorchRL env, the one-step policy with fresh N(0, I) noise per s
 from __future__ import annotations
 
 import copy
+import functools
 
 import gymnasium
 import numpy as np
@@ -84,18 +85,19 @@ class EpisodeEnd(gymnasium.Wrapper):
         return out
 
 
-def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, on_episode_end=None):
+def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, wrappers=(), **make_kwargs):
     """The dataset's evaluation environment as a TorchRL env with float32
     observations and actions in [-1, 1] (:func:`action_scaling`), and its episode step limit.
     A dict observation is concatenated into ``observation`` in the dataset's order
-    (``dataset.observation_keys``), as the dataset flattened it. ``on_episode_end()`` is called at
-    the end of each episode."""
-    gym_env = dataset.make_env()
+    (``dataset.observation_keys``), as the dataset flattened it. ``wrappers`` (gymnasium wrapper
+    classes or factories) wrap the gymnasium env in turn; ``make_kwargs`` go to ``gymnasium.make``
+    (``render_mode``, ``width``, ...)."""
+    gym_env = dataset.make_env(**make_kwargs)
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
     if dataset.hub == "ogbench":
         gym_env = SuccessInfo(gym_env)
-    if on_episode_end is not None:
-        gym_env = EpisodeEnd(gym_env, on_episode_end)
+    for wrapper in wrappers:
+        gym_env = wrapper(gym_env)
     env = GymWrapper(gym_env, device="cpu")
     if dataset.hub == "ogbench":
         # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's
@@ -133,7 +135,7 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
     """
     _, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
     return Evaluator(
-        lambda: make_torchrl_env(dataset, seed=seed, on_episode_end=on_episode_end)[0],
+        lambda: make_torchrl_env(dataset, seed=seed, wrappers=[functools.partial(EpisodeEnd, callback=on_episode_end)] if on_episode_end else ())[0],
         policy_factory=lambda env: EvalPolicy(actor_network, seed=seed),
         num_trajectories=episodes,
         max_steps=max_steps,

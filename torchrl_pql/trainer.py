@@ -431,14 +431,25 @@ def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, re
     return policy, make_torchrl_env(dataset, seed=seed)[0]
 
 
-def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None, progress: bool = False) -> dict:
+def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None, progress: bool = False,
+                 video_dir=None, video_episodes: int = 4, video_size: int = 160) -> dict:
     """Evaluates a run directory's newest readable (or best-evaluated) checkpoint on the
-    dataset's environment; returns the checkpoint's name and step with the scores."""
+    dataset's environment (no scores with ``episodes=0``); returns the checkpoint's name and step
+    with the scores. With ``video_dir``, ``video_episodes`` more episodes are rendered into it
+    (:func:`torchrl_pql.video.record`), listed under ``"videos"``."""
     from torchrl_pql.evaluate import evaluate
 
     _, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
-    result = evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed, progress=progress)
-    return {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"], **result}
+    result = {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"]}
+    if episodes:
+        result.update(evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed, progress=progress))
+    if video_dir is not None:
+        from torchrl_pql.video import record
+
+        videos = record(loss.actor_network, dataset, video_dir, episodes=video_episodes, seed=seed, size=video_size,
+                        log=lambda m: print(m, file=sys.stderr))
+        result["videos"] = [str(p) for p in videos]
+    return result
 
 
 __all__ = ["make_trainer", "train", "configure_and_load", "load_run", "load_policy", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]

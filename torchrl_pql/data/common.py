@@ -36,7 +36,7 @@ class OfflineDataset:
     name: str
     source: str
     data: TensorDict
-    make_env: Callable[[], object]
+    make_env: Callable[..., object]  # keyword arguments go to gymnasium.make (render_mode, width, height)
     action_low: np.ndarray
     action_high: np.ndarray
     hub: str  # where it came from: "ogbench", "minari" or "d4rl"

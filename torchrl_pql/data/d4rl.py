@@ -34,13 +34,13 @@ def parse_d4rl_name(name: str) -> str:
     return match["env"]
 
 
-def make_d4rl_env(env: str):
+def make_d4rl_env(env: str, **kwargs):
     """Gymnasium's MuJoCo environment for a D4RL gym-mujoco dataset, 1000-step episodes (see :func:`load_d4rl`)."""
     import gymnasium
 
     with warnings.catch_warnings():  # -v4 is the version D4RL's data match, not an oversight
         warnings.filterwarnings("ignore", message=".*is out of date", category=DeprecationWarning)
-        return gymnasium.make(D4RL_ENVS[env], max_episode_steps=1000)
+        return gymnasium.make(D4RL_ENVS[env], max_episode_steps=1000, **kwargs)
 
 
 def unflagged_ends(next_obs: np.ndarray, following: np.ndarray, ends: np.ndarray) -> np.ndarray:

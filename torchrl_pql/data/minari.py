@@ -57,9 +57,9 @@ def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
 
 
 def _make_minari_env(dataset):
-    def make_env():
+    def make_env(**kwargs):
         import_gymnasium_robotics()
-        return dataset.recover_environment()
+        return dataset.recover_environment(**kwargs)
 
     return make_env
 

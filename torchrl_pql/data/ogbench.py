@@ -190,7 +190,7 @@ def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> O
         name=f"ogbench:{parsed.singletask}",
         source=str(path),
         data=data,
-        make_env=lambda: ogbench.make_env_and_datasets(parsed.singletask, env_only=True),
+        make_env=lambda **kwargs: ogbench.make_env_and_datasets(parsed.singletask, env_only=True, **kwargs),
         action_low=low,
         action_high=high,
         hub="ogbench",
