@@ -441,3 +441,26 @@ def test_eval_video_without_a_gl_backend_is_one_line_naming_what_was_tried(tiny_
     assert err.startswith("torchrl-pql: error: cannot render: no MuJoCo OpenGL backend works here (MUJOCO_GL tried: nonesuch (")
     assert "install EGL (libegl1) or OSMesa (libosmesa6)" in err
     assert not (tmp_path / "v").exists()
+
+
+def test_videos_during_training_change_nothing_the_run_learns(data_dir, tmp_path, capsys):
+    from torchrl_pql._compat import RenderError, headless_mujoco_gl
+
+    try:
+        headless_mujoco_gl()
+    except RenderError as err:
+        pytest.skip(f"no OpenGL backend for MuJoCo here: {err}")
+    npz = data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"
+    base = ["train", str(npz), "--data-dir", str(data_dir), *TINY, "--steps", "4", "--eval-episodes", "0", "--log-interval", "1"]
+    assert main([*base, "--run-dir", str(tmp_path / "plain")]) == 0
+    capsys.readouterr()
+    assert main([*base, "--run-dir", str(tmp_path / "filmed"), "--video-interval", "2", "--video-size", "32",
+                 "--logger", "tensorboard"]) == 0
+    out = capsys.readouterr().out
+    videos = sorted(p.name for p in (tmp_path / "filmed" / "videos").iterdir())
+    assert videos == ["step-2_episode-0_success-0_return-200.0.mp4", "step-4_episode-0_success-0_return-200.0.mp4"]
+    assert len(_frames(tmp_path / "filmed" / "videos" / videos[0])) == 201
+    assert out.count("video: the TensorboardLogger needs moviepy.editor for videos") == 1  # said once, not per video
+    plain, filmed = (json.loads((tmp_path / run / "metrics.json").read_text())["train"] for run in ("plain", "filmed"))
+    losses = [[{k: v for k, v in row.items() if k.startswith("loss_")} for row in rows] for rows in (plain, filmed)]
+    assert losses[0] == losses[1] and len(plain) == 4 and "loss_pde" in losses[0][0]

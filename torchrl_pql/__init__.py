@@ -41,6 +41,11 @@ load_policy(run_dir, *, best=False, seed=0, data_dir=None, return_env=False)
     [-1, 1]); with ``return_env`` also the dataset's torchrl env, whose ``ActionScaling`` maps them
     to the environment's bounds: ``policy, env = load_policy(run, return_env=True); env.rollout(1000, policy)``
 
+torchrl_pql.video.record(actor_network, dataset, directory, *, episodes=4, seed=0, size=160)
+    episodes rendered headless (``_compat.headless_mujoco_gl``), one mp4 each (imageio's FFmpeg,
+    the ``[video]`` extra) or gif, named with its success and return (``eval --video``;
+    ``eval.video_interval`` films training through ``hooks.VideoHook``)
+
 torchrl_pql.sweep, torchrl_pql.study, torchrl_pql.diagnostics
     submitit sweeps; rliable aggregation (IQM, CIs, profiles); the flow's Jacobian over t, path
     straightness, noise sensitivity

@@ -144,6 +144,10 @@ class EvalConfig:
     episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes", free_on_resume=True)
     mode: str = arg("sync", "sync pauses training; async evaluates in a thread while training goes on",
                     choices=EVAL_MODES, flag="eval-mode", neutral=True)
+    video_interval: int = arg(0, "gradient steps between videos of the policy, into the run's videos/ and to a wandb or "
+                              "tensorboard logger (0: none)", flag="video-interval", neutral=True)
+    video_episodes: int = arg(1, "episodes per video step", flag="video-episodes", neutral=True)
+    video_size: int = arg(160, "video frames' width and height in pixels", flag="video-size", neutral=True)
 
 
 @dataclass
@@ -238,9 +242,12 @@ def validate(cfg: PQLConfig) -> None:
     for path in positive:
         if get(cfg, path) < 1:
             raise ValueError(f"config: {path} must be positive, got {get(cfg, path)}")
-    for path in ("eval.episodes", "trainer.online_steps", "data.anneal_steps"):
+    for path in ("eval.episodes", "trainer.online_steps", "data.anneal_steps", "eval.video_interval"):
         if get(cfg, path) < 0:
             raise ValueError(f"config: {path} must be >= 0, got {get(cfg, path)}")
+    if cfg.eval.video_episodes < 1 or cfg.eval.video_size < 16:
+        raise ValueError(f"config: eval.video_episodes must be >= 1 and eval.video_size >= 16, "
+                         f"got {cfg.eval.video_episodes} and {cfg.eval.video_size}")
     if cfg.data.anneal_steps and not cfg.data.balanced_sampling:
         raise ValueError(f"config: data.anneal_steps ({cfg.data.anneal_steps}) anneals balanced sampling: "
                          "set data.balanced_sampling=true or data.anneal_steps=0")

@@ -8,14 +8,19 @@ Each has a test of what torchrl does alone (``tests/test_hooks.py``):
 - :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
   losses) to the logger, the progress bar and ``metrics.json``;
 - :class:`StepEvaluatorHook`: evaluation by torchrl's ``Evaluator`` counted in gradient
-  steps (torchrl's ``EvaluatorHook`` counts collected frames, which stay 0 while training offline).
+  steps (torchrl's ``EvaluatorHook`` counts collected frames, which stay 0 while training offline);
+- :class:`VideoHook`: videos of the policy every ``eval.video_interval`` steps.
 
 Checkpoints (verification, rotation, restore) are ``torchrl_pql.checkpoints``.
 """
 from __future__ import annotations
 
+import importlib.util
 import json
+import pathlib
 import time
+
+import torch
 
 from torchrl.trainers import OptimizationStepper, TrainerHookBase
 
@@ -230,7 +235,50 @@ class StepEvaluatorHook(TrainerHookBase):
         trainer.register_op("shutdown", self.shutdown)
 
 
+class VideoHook(TrainerHookBase):
+    """Every ``every_steps`` gradient steps, ``episodes`` episodes of the policy with that step's
+    weights, rendered (:func:`torchrl_pql.video.render_episodes`; training pauses meanwhile) into
+    ``directory`` as ``step-<n>_episode-<i>_...`` files, and to a wandb or tensorboard logger as
+    ``evaluation/video`` where its encoder (moviepy) is installed; a logger that cannot take it is
+    said once. Written here: torchrl's ``LogValidationReward`` counts collected frames, as
+    ``EvaluatorHook`` does, and its ``VideoRecorder`` writes a CSV logger's mp4 through torchcodec,
+    which needs FFmpeg's libraries on the system. Torch's global generator is left as it was."""
+
+    def __init__(self, dataset, directory, *, every_steps: int, episodes: int = 1, size: int = 160, seed: int = 0, log=print):
+        self.dataset, self.directory, self.every_steps, self.episodes = dataset, pathlib.Path(directory), every_steps, episodes
+        self.size, self.seed, self.log, self.trainer, self.said = size, seed, log, None, False
+
+    def __call__(self) -> None:
+        from torchrl_pql.video import record
+
+        step = self.trainer.completed_steps
+        if step % self.every_steps or self.trainer.stop_reason is not None:
+            return
+        with torch.random.fork_rng(devices=[]):
+            paths, frames = record(self.trainer.loss_module.actor_network, self.dataset, self.directory,
+                                   episodes=self.episodes, size=self.size, seed=self.seed, prefix=f"step-{step}_", log=self.log)
+        self.log(f"step {step}: video {', '.join(p.name for p in paths)}")
+        logger = self.trainer.logger
+        # tensorboard's video needs moviepy < 2 (torch imports moviepy.editor), wandb's any moviepy
+        encoder = {"WandbLogger": "moviepy", "TensorboardLogger": "moviepy.editor"}.get(type(logger).__name__)
+        if encoder is None:
+            return
+        if importlib.util.find_spec(encoder.partition(".")[0]) is None or (
+                encoder == "moviepy.editor" and importlib.util.find_spec(encoder) is None):
+            if not self.said:
+                self.log(f"video: the {type(logger).__name__} needs {encoder} for videos; they are in {self.directory}")
+                self.said = True
+            return
+        for video in frames:  # (1, T, C, H, W), as torchrl's loggers take it
+            logger.log_video("evaluation/video", video.permute(0, 3, 1, 2).unsqueeze(0), step=step)
+
+    def register(self, trainer, name: str = "video_hook") -> None:
+        self.trainer = trainer
+        trainer.register_op("post_optim", self)
+
+
 __all__ = [
+    "VideoHook",
     "UpdateStepper",
     "Interrupted",
     "StepEvaluatorHook",

@@ -35,7 +35,7 @@ from torchrl_pql.checkpoints import (
 from torchrl_pql.config import PQLConfig, to_dict, validate
 from torchrl_pql.data import OfflineDataset
 from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
-from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper
+from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper, VideoHook
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
@@ -111,7 +111,7 @@ class PQLTrainer(OfflineToOnlineTrainer):
     """
 
     def __init__(self, *, update: Update, train_log: TrainLog, evaluation: StepEvaluatorHook | None = None,
-                 compile_warm_up: bool = False, log=print, **kwargs) -> None:
+                 video: VideoHook | None = None, compile_warm_up: bool = False, log=print, **kwargs) -> None:
         target = kwargs.pop("target_net_updater")
         if kwargs.get("checkpoint_rotation") is not None:  # torchrl takes metadata only with a rotation
             kwargs.setdefault("checkpoint_metadata", PQLTrainer.step_and_score)
@@ -122,8 +122,9 @@ class PQLTrainer(OfflineToOnlineTrainer):
         self.optimization_stepper = UpdateStepper(update, check_every=train_log.interval, last_step=total)
         self.optimization_stepper.register(self)
         train_log.register(self)
-        if evaluation is not None:
-            evaluation.register(self)
+        for hook in (evaluation, video):
+            if hook is not None:
+                hook.register(self)
         regularizer = getattr(self.loss_module, "jacobian_regularizer", None)
         if regularizer is not None and regularizer.warmup_steps:  # lambda follows the step, also after a resume
             self.register_op("setup", lambda: regularizer.set_progress(self.completed_steps))
@@ -257,6 +258,9 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
         update=update,
         train_log=train_log,
         evaluation=evaluation,
+        video=VideoHook(dataset, pathlib.Path(cfg.trainer.run_dir) / "videos", every_steps=cfg.eval.video_interval,
+                        episodes=cfg.eval.video_episodes, size=cfg.eval.video_size, seed=cfg.trainer.seed,
+                        log=log) if cfg.eval.video_interval else None,
         compile_warm_up=cfg.trainer.compile,
         log=log,
         loss_module=loss,
@@ -446,7 +450,7 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     if video_dir is not None:
         from torchrl_pql.video import record
 
-        videos = record(loss.actor_network, dataset, video_dir, episodes=video_episodes, seed=seed, size=video_size,
+        videos, _ = record(loss.actor_network, dataset, video_dir, episodes=video_episodes, seed=seed, size=video_size,
                         log=lambda m: print(m, file=sys.stderr))
         result["videos"] = [str(p) for p in videos]
     return result

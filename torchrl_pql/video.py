@@ -80,17 +80,17 @@ def write_video(frames, path: pathlib.Path, *, fps: float = FPS) -> pathlib.Path
 
 
 def record(actor_network, dataset: OfflineDataset, directory, *, episodes: int = 4, seed: int = 0,
-           size: int = SIZE, log=print) -> list[pathlib.Path]:
+           size: int = SIZE, prefix: str = "", log=print) -> tuple[list[pathlib.Path], list[torch.Tensor]]:
     """Renders ``episodes`` episodes (:func:`render_episodes`) into ``directory``, one file each:
-    ``episode-<i>_success-<0|1>_return<+r>.mp4`` (``success`` only where the environment reports one);
-    returns the paths."""
+    ``<prefix>episode-<i>_success-<0|1>_return<+r>.mp4`` (``success`` only where the environment
+    reports one); returns the paths and each episode's frames."""
     rendered = render_episodes(actor_network, dataset, episodes=episodes, seed=seed, size=size)
     directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    if importlib.util.find_spec("imageio_ffmpeg") is None:
+    if importlib.util.find_spec("imageio_ffmpeg") is None and not any(directory.glob("*.gif")):  # once
         log('video: no mp4 encoder installed (pip install "torchrl_pql[video]"): writing gifs')
     paths = []
     for i, episode in enumerate(rendered):
         outcome = "" if episode["success"] is None else f"_success-{int(episode['success'])}"
-        paths.append(write_video(episode["frames"], directory / f"episode-{i}{outcome}_return{episode['return']:+.1f}"))
-    return paths
+        paths.append(write_video(episode["frames"], directory / f"{prefix}episode-{i}{outcome}_return{episode['return']:+.1f}"))
+    return paths, [episode["frames"] for episode in rendered]
