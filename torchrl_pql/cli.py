@@ -326,33 +326,24 @@ def quiet_third_party() -> None:
 def main(argv: list[str] | None = None) -> int:
     from torchrl_pql.checkpoints import CheckpointDamaged
     from torchrl_pql.rundir import RunDirBusy
-    from torchrl_pql.trainer import Interrupted, NonFiniteError
+    from torchrl_pql.trainer import Interrupted, NonFiniteError, flushed_denormals
 
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     quiet_third_party()
     overrides = _split_overrides(parser, args, extra)
-    flush = args.command == "train" and getattr(args, "trainer.flush_denormal", True)
-    if flush:
-        from torchrl_pql.trainer import denormals_flushed, flush_denormals
-
-        flushing = denormals_flushed()
-        flush_denormals()  # before any parallel torch work, so every torch thread inherits it
-    try:
-        if args.command in ("train", "sweep"):
-            return {"train": cmd_train, "sweep": cmd_sweep}[args.command](args, overrides)
-        return {"eval": cmd_eval, "generate": cmd_generate, "info": cmd_info, "diagnose": cmd_diagnose}[args.command](args)
-    except Interrupted as err:
-        print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
-        return 130
-    except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, RenderError, ValueError, OSError) as err:
-        print(f"torchrl-pql: error: {err}", file=sys.stderr)
-        return 2
-    finally:
-        if flush and not flushing:  # main() called from Python leaves the caller's setting
-            import torch
-
-            torch.set_flush_denormal(False)
+    # before any parallel torch work, so every torch thread inherits it; main() from Python restores the caller's
+    with flushed_denormals(args.command == "train" and getattr(args, "trainer.flush_denormal", True)):
+        try:
+            if args.command in ("train", "sweep"):
+                return {"train": cmd_train, "sweep": cmd_sweep}[args.command](args, overrides)
+            return {"eval": cmd_eval, "generate": cmd_generate, "info": cmd_info, "diagnose": cmd_diagnose}[args.command](args)
+        except Interrupted as err:
+            print(f"torchrl-pql: interrupted: {err}", file=sys.stderr)
+            return 130
+        except (CLIError, DatasetError, NonFiniteError, RunDirBusy, CheckpointDamaged, RenderError, ValueError, OSError) as err:
+            print(f"torchrl-pql: error: {err}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

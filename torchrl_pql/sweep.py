@@ -196,18 +196,12 @@ class SweepJob(submitit.helpers.Checkpointable):
     it with the same runs, which then skip what finished and resume what did not."""
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
-        import torch
-
         from torchrl_pql.config import PQLConfig, apply
-        from torchrl_pql.trainer import denormals_flushed, flush_denormals
+        from torchrl_pql.trainer import flushed_denormals
 
-        flushing = denormals_flushed()
-        if apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal:
-            flush_denormals()  # first, so torch's worker threads inherit it
-        try:
+        # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
+        with flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
             return [str(train_run(run, sweep)) for run in runs]
-        finally:  # as it was (the debug cluster runs jobs in the caller's process)
-            torch.set_flush_denormal(flushing)
 
 
 def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: int = 1, partition: str | None = None,

@@ -9,6 +9,7 @@ and adds PQL's stepper and hooks (``torchrl_pql.hooks``).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -306,23 +307,20 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
                             "or train in another --run-dir")
         device = torch.device(cfg.trainer.device)
         cuda = [device.index if device.index is not None else torch.cuda.current_device()] if device.type == "cuda" else []
-        threads, flushing = torch.get_num_threads(), denormals_flushed()
+        threads = torch.get_num_threads()
         if cfg.trainer.threads:
             torch.set_num_threads(cfg.trainer.threads)
-        if cfg.trainer.flush_denormal:
-            flush_denormals()
-            if (covered := denormal_flush_coverage()) < 1:
-                log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
-                    "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
         numpy_state, python_state = np.random.get_state(), random.getstate()
         wandb_service = os.environ.get("WANDB_SERVICE")  # wandb's service, if the caller had one running
         try:
-            with torch.random.fork_rng(devices=cuda):  # the run seeds the global generators; the caller's come back
+            # the run seeds the global generators and flushes denormals; the caller's come back
+            with torch.random.fork_rng(devices=cuda), flushed_denormals(cfg.trainer.flush_denormal):
+                if cfg.trainer.flush_denormal and (covered := denormal_flush_coverage()) < 1:
+                    log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
+                        "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
                 return _train(cfg, dataset, run_dir, resume=resume, log=log)
         finally:  # as the caller had them
             torch.set_num_threads(threads)
-            if cfg.trainer.flush_denormal and not flushing:
-                torch.set_flush_denormal(False)  # this thread's setting
             np.random.set_state(numpy_state)
             random.setstate(python_state)
             if cfg.logger.backend == "wandb" and wandb_service is None and "wandb" in sys.modules:
@@ -332,6 +330,19 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
 def denormals_flushed() -> bool:
     """Whether this thread flushes denormal floats to zero now (torch has no getter: a probe)."""
     return bool((torch.tensor([1e-39]) * 1.0 == 0).item())
+
+
+@contextlib.contextmanager
+def flushed_denormals(enabled: bool = True):
+    """The block with denormals flushed (:func:`flush_denormals`, if ``enabled``); this thread's
+    setting as it was after."""
+    before = denormals_flushed()
+    if enabled:
+        flush_denormals()
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(before)
 
 
 def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, resume: bool, log) -> dict:
@@ -364,23 +375,21 @@ def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *
 
     In order: the config's defaults, the dataset's per-task preset
     (``torchrl_pql.presets``, unless ``preset=False``), ``values`` (dotted keys) and
-    ``overrides`` (``"key=value"`` strings), so what the caller names wins. The
-    settings are checked before the dataset is loaded.
+    ``overrides`` (``"key=value"`` strings), so what the caller names wins: one merge, checked
+    before the dataset is loaded.
     """
     from torchrl_pql.config import apply
-    from torchrl_pql.data import default_data_dir, load_dataset
+    from torchrl_pql.data import default_data_dir, hub_name, load_dataset
     from torchrl_pql.presets import task_preset
 
-    values, overrides = dict(values or {}), list(overrides)
-    requested = apply(PQLConfig(), values, overrides)  # before the preset: data_dir and task
-    data_dir = pathlib.Path(data_dir or requested.data.data_dir or default_data_dir()).expanduser()
     if ":" not in dataset and pathlib.Path(dataset).expanduser().is_file():  # kept absolute: config.json reads from anywhere
         dataset = str(pathlib.Path(dataset).expanduser().resolve())
-    loaded = load_dataset(dataset, data_dir=data_dir, task=requested.data.task)
-    merged = {**(task_preset(loaded.name) if preset else {}), **values, "data.dataset": dataset}
-    if requested.data.data_dir:
-        merged["data.data_dir"] = str(data_dir.resolve())
-    return apply(PQLConfig(), merged, overrides), loaded
+    cfg = apply(PQLConfig(), task_preset(hub_name(dataset)) if preset else {}, dict(values or {}), list(overrides),
+                {"data.dataset": dataset})
+    resolved = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
+    if cfg.data.data_dir:
+        cfg.data.data_dir = str(resolved.resolve())
+    return cfg, load_dataset(dataset, data_dir=resolved, task=cfg.data.task)
 
 
 def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:

@@ -73,13 +73,23 @@ def load_dataset(
             raise DatasetError(f"{spec}: task {task} given, but only OGBench datasets have evaluation tasks")
         return HUBS[prefix](name, root=data_dir / prefix, download=download, **({} if task is None else {"task": task}))
     path = pathlib.Path(spec).expanduser()
-    if path.suffix == ".npz":
-        env = next((e for e in sorted(OGBENCH_DATASETS, key=len, reverse=True) if path.name.startswith(e + "-")), None)
-        if env is None:
-            raise DatasetError(f"{path}: the file name must start with an OGBench environment ({', '.join(OGBENCH_DATASETS)})")
-        kind = next((t for t in OGBENCH_DATASETS[env] if path.name.startswith(f"{env}-{t}-")), OGBENCH_DATASETS[env][0])
-        return torchrl_load_dataset(f"ogbench:{env}-{kind}-singletask-v0", dataset_path=path, task=task).offline
-    raise DatasetError(f"unknown dataset {spec!r}: use ogbench:<name>, minari:<id>, d4rl:<name> or a path to an OGBench .npz file")
+    return torchrl_load_dataset(hub_name(spec), dataset_path=path, task=task).offline
+
+
+def hub_name(spec: str) -> str:
+    """The ``<prefix>:<name>`` a spec loads as, without loading it (what the per-task presets
+    match): the spec itself, or for an ``.npz`` path the OGBench dataset its file name starts with."""
+    prefix, colon, _ = spec.partition(":")
+    if colon and prefix in HUBS:
+        return spec
+    path = pathlib.Path(spec).expanduser()
+    if path.suffix != ".npz":
+        raise DatasetError(f"unknown dataset {spec!r}: use ogbench:<name>, minari:<id>, d4rl:<name> or a path to an OGBench .npz file")
+    env = next((e for e in sorted(OGBENCH_DATASETS, key=len, reverse=True) if path.name.startswith(e + "-")), None)
+    if env is None:
+        raise DatasetError(f"{path}: the file name must start with an OGBench environment ({', '.join(OGBENCH_DATASETS)})")
+    kind = next((t for t in OGBENCH_DATASETS[env] if path.name.startswith(f"{env}-{t}-")), OGBENCH_DATASETS[env][0])
+    return f"ogbench:{env}-{kind}-singletask-v0"
 
 
 def register() -> None:
