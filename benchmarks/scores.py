@@ -36,6 +36,9 @@ PROFILES = {
     # intermediate evaluations and 50 at the end
     "study": {"networks.hidden_sizes": [256, 256], "trainer.steps": 40_000, "eval.interval": 10_000, "eval.episodes": 25,
               "trainer.compile": True},
+    # the study's longer budget (issue "A PQL that beats FQL", part 2): 5x the steps, evaluations every 20k
+    "long": {"networks.hidden_sizes": [256, 256], "trainer.steps": 200_000, "eval.interval": 20_000, "eval.episodes": 25,
+             "trainer.compile": True},
     # the first CPU table (before the study): 20k steps, FQL's tanh GELU
     "cpu": {"networks.hidden_sizes": [256, 256], "trainer.steps": 20_000, "eval.interval": 5_000, "eval.episodes": 25,
             "networks.activation": "gelu_tanh"},
@@ -45,7 +48,7 @@ PROFILES = {
     # seconds: checks the pipeline end to end
     "smoke": {"networks.hidden_sizes": [16], "trainer.steps": 20, "eval.interval": 10, "eval.episodes": 1},
 }
-FINAL_EPISODES = {"paper": 0, "study": 50, "cpu": 0, "embedded": 0, "smoke": 1}  # 0: the last training evaluation is final
+FINAL_EPISODES = {"paper": 0, "study": 50, "long": 50, "cpu": 0, "embedded": 0, "smoke": 1}  # 0: the last training evaluation is final
 
 
 def profile_overrides(profile: dict) -> list[str]:

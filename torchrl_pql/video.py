@@ -28,8 +28,8 @@ FPS = 20  # OGBench's control rate (0.05 s a step)
 
 class QuickShadows(gymnasium.Wrapper):
     """A 1024-pixel shadow map and no multisampling for MuJoCo's offscreen frames, set at each
-    reset (OGBench compiles its model there): a CPU draws a frame about 3x faster than at
-    OGBench's 4096 and 4 samples, with the same picture at this size."""
+    reset (OGBench compiles its model there): a CPU draws a frame 2.7x faster than at OGBench's
+    4096 and 4 samples, with the same picture at this size (``benchmarks/render.py``)."""
 
     def reset(self, **kwargs):
         out = self.env.reset(**kwargs)
