@@ -464,3 +464,23 @@ def test_videos_during_training_change_nothing_the_run_learns(data_dir, tmp_path
     plain, filmed = (json.loads((tmp_path / run / "metrics.json").read_text())["train"] for run in ("plain", "filmed"))
     losses = [[{k: v for k, v in row.items() if k.startswith("loss_")} for row in rows] for rows in (plain, filmed)]
     assert losses[0] == losses[1] and len(plain) == 4 and "loss_pde" in losses[0][0]
+
+
+def test_the_best_evaluation_is_kept_past_the_rotation_and_eval_best_reads_it(data_dir, tmp_path, capsys, monkeypatch):
+    from torchrl_pql import hooks
+
+    real = hooks.scores
+    made_up = {2: 50.0, 4: 10.0, 6: 0.0}  # an untrained policy scores 0% each time: the scores are set per step
+    monkeypatch.setattr(hooks, "scores", lambda result, dataset: {**real(result, dataset), "success": made_up[int(result["eval/step"])]})
+    run = tmp_path / "run"
+    assert main(["train", str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), "--data-dir", str(data_dir),
+                 "--run-dir", str(run), *TINY, "--steps", "6", "--eval-interval", "2", "--eval-episodes", "1",
+                 "--checkpoint-interval", "2", "trainer.keep_last=1"]) == 0
+    assert [(row["step"], row["success"]) for row in json.loads((run / "metrics.json").read_text())["eval"]] == list(made_up.items())
+    kept = sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.startswith("checkpoint-"))
+    assert kept == ["checkpoint-000000000002", "checkpoint-000000000006"]  # the newest, and the best evaluation
+    capsys.readouterr()
+    for flags, step in (([], 6), (["--best"], 2)):
+        assert main(["eval", str(run), "--episodes", "1", "--no-progress", *flags]) == 0
+        result = json.loads(capsys.readouterr().out)
+        assert (result["checkpoint"], result["step"]) == (f"checkpoint-{step:012d}", step)

@@ -215,3 +215,31 @@ def test_a_minari_datasets_recovered_environment_acts_in_its_own_bounds(tmp_path
     trainer.train()
     online = trainer.replay_buffer.online_buffer[:]
     assert len(online) == 20 and online["action"].abs().max() <= 1  # stored in the data's [-1, 1] units
+
+
+def test_online_exploration_is_the_one_step_policys_own_fresh_noise(cube, tmp_path):
+    torch.manual_seed(0)
+    trainer = make_trainer(online_config(tmp_path, steps=4, online_steps=60, log_interval=4, alpha=300.0), cube)
+    module = trainer.loss_module.actor_network.module  # torchrl's OneStepModel: network(cat(observation, noise))
+    forward, acted = module.network.forward, []
+
+    def spy(inputs):
+        out = forward(inputs)
+        if inputs.shape[:-1].numel() == 1:  # the collector's step (training batches have 32 rows)
+            acted.append((inputs.detach().reshape(-1)[-cube.action_dim:].clone(), out.detach().reshape(-1).clamp(-1, 1)))
+        return out
+
+    module.network.forward = spy
+    trainer.train()
+    online = trainer.replay_buffer.online_buffer[:]
+    noise, actions = (torch.stack(column) for column in zip(*acted))
+    # the collector runs the policy once when it is built (to read its outputs' specs), then once per step
+    assert noise.shape == actions.shape == (61, cube.action_dim)
+    noise, actions = noise[1:], actions[1:]
+    assert torch.equal(online["action"], actions)  # what the environment received is the policy's output for that noise
+    assert len({row.numpy().tobytes() for row in noise}) == 60  # fresh noise each step, N(0, I)
+    assert abs(noise.mean().item()) < 0.3 and 0.8 < noise.std().item() < 1.2
+    module.network.forward = forward
+    with torch.no_grad():  # the noise matters: the same observations with no noise act otherwise
+        still = module(online["observation"], torch.zeros_like(noise))
+    assert (still - actions).abs().max() > 1e-3
