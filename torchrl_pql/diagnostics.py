@@ -28,6 +28,7 @@ import pathlib
 import torch
 
 from torchrl_pql.loss import PQLLoss
+from torchrl_pql.report import pyplot, save_figure
 
 T_GRID = tuple(round(0.05 * i, 2) for i in range(20))  # 0, 0.05, ..., 0.95
 
@@ -94,10 +95,7 @@ def diagnose_run(run_dir, *, batch: int = 1024, seed: int = 0, best: bool = Fals
 
 def plot(results: list[dict], path) -> pathlib.Path:
     """``||J||_F^2`` against ``t`` (log scale, with the ideal ``d / (1 - t)^2``), straightness and noise sensitivity."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     labels = [f"{r['variant']} ({r['run']}, step {r['step']:,})" for r in results]
@@ -118,10 +116,7 @@ def plot(results: list[dict], path) -> pathlib.Path:
     axes[2].legend(fontsize=7)
     for ax in axes[1:]:
         ax.set_xticks(list(x), [r["variant"] for r in results], fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return pathlib.Path(path)
+    return save_figure(fig, path, 120)
 
 
 def to_markdown(results: list[dict]) -> str:

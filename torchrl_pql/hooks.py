@@ -1,17 +1,7 @@
 """What torchrl 0.15's trainer and checkpoints lack for an offline PQL run, as small pieces.
 
-Each has a test of what torchrl does alone (``tests/test_hooks.py``):
-
-- :class:`UpdateStepper`: one compiled update per step (``torchrl_pql.update``); a NaN/inf
-  loss term or gradient norm is skipped on the device and stops the run at the next log row
-  or checkpoint, naming it and the step;
-- :class:`TrainLog`: rows every ``logger.interval`` steps (steps/s, gradient norm,
-  losses) to the logger, the progress bar and ``metrics.json``;
-- :class:`StepEvaluatorHook`: evaluation by torchrl's ``Evaluator`` counted in gradient
-  steps (torchrl's ``EvaluatorHook`` counts collected frames, which stay 0 while training offline);
-- :class:`VideoHook`: videos of the policy every ``eval.video_interval`` steps.
-
-Checkpoints (verification, rotation, restore) are ``torchrl_pql.checkpoints``.
+:class:`UpdateStepper`, :class:`TrainLog`, :class:`StepEvaluatorHook` and :class:`VideoHook`, each
+with a test of what torchrl does alone (``tests/test_hooks.py``). Checkpoints are ``torchrl_pql.checkpoints``.
 """
 from __future__ import annotations
 
@@ -37,12 +27,9 @@ class UpdateStepper(OptimizationStepper):
     backward, optimizer step and target update, compiled whole when asked, with no host read.
 
     torchrl's ``DefaultOptimizationStepper`` reads the gradient norm on the host every step
-    (``float(gn)``) and lets a NaN reach the parameters (``tests/test_hooks.py`` shows it). Here a
-    non-finite step is skipped on the device, and the device's record of the first one is read
-    every ``check_every`` steps (the log rows), at the last step and before every checkpoint
-    (:meth:`check`, called by :class:`~torchrl_pql.trainer.PQLTrainer`), raising
-    :class:`NonFiniteError` with the step and the term: no such value reaches the parameters,
-    a log row or a checkpoint.
+    (``float(gn)``) and lets a NaN reach the parameters (``tests/test_hooks.py`` shows it). Here the
+    device's record of a skipped non-finite step is read every ``check_every`` steps (the log rows),
+    at the last step and before every checkpoint (:meth:`check`), raising :class:`NonFiniteError`.
     """
 
     def __init__(self, update, *, check_every: int, last_step: int) -> None:
@@ -241,8 +228,7 @@ class VideoHook(TrainerHookBase):
     ``directory`` as ``step-<n>_episode-<i>_...`` files, and to a wandb or tensorboard logger as
     ``evaluation/video`` where its encoder (moviepy) is installed; a logger that cannot take it is
     said once. Written here: torchrl's ``LogValidationReward`` counts collected frames, as
-    ``EvaluatorHook`` does, and its ``VideoRecorder`` writes a CSV logger's mp4 through torchcodec,
-    which needs FFmpeg's libraries on the system. Torch's global generator is left as it was."""
+    ``EvaluatorHook`` does (the writer: see ``torchrl_pql.video``). Torch's global generator is left as it was."""
 
     def __init__(self, dataset, directory, *, every_steps: int, episodes: int = 1, size: int = 160, seed: int = 0, log=print):
         self.dataset, self.directory, self.every_steps, self.episodes = dataset, pathlib.Path(directory), every_steps, episodes

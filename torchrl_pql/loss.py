@@ -165,10 +165,6 @@ class PQLLoss(FQLLoss):
             **kwargs,
         )
 
-    def _velocity_fn(self, flow_td: TensorDictBase, shape: torch.Size) -> _VelocityField:
-        """The velocity field as a function of the (flattened) noisy action alone."""
-        return _VelocityField(self, flow_td, shape)
-
     def _interpolant(self, action: torch.Tensor, *, beta_time: bool):
         """``(a_t, x0, t, w_t)``: ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``, t from the
         Beta sampler (``w_t`` its eq. 11 weight) or, without one, uniform (``w_t`` None)."""
@@ -203,7 +199,7 @@ class PQLLoss(FQLLoss):
         regularizer = self.jacobian_regularizer
         fused = regularizer is not None and regularizer.time == "shared"
         with self.flow_policy_params.to_module(self.flow_policy):
-            velocity_fn = self._velocity_fn(self._flow_td(tensordict, time), action.shape)
+            velocity_fn = _VelocityField(self, self._flow_td(tensordict, time), action.shape)
             flat = interpolant.reshape(-1, action.shape[-1])
             if fused:
                 velocity, penalty = regularizer.value_and_penalty(velocity_fn, flat, time)
@@ -238,7 +234,7 @@ class PQLLoss(FQLLoss):
         point, _, time, _ = self._interpolant(sub_action, beta_time=regularizer.time == "shared")
         sub_td = self._flow_td(tensordict, time, rows=used)
         with self.flow_policy_params.to_module(self.flow_policy):
-            penalty = regularizer(self._velocity_fn(sub_td, sub_action.shape), point, time)
+            penalty = regularizer(_VelocityField(self, sub_td, sub_action.shape), point, time)
         metadata = self._pde_terms(regularizer.spread(penalty, rows), tensordict, action)
         return metadata.pop("loss_pde"), metadata
 

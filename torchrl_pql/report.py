@@ -24,12 +24,26 @@ def summary_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(metrics: dict, path: pathlib.Path) -> pathlib.Path:
-    """PNG of the losses, the Jacobian-norm estimate and evaluation over steps."""
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (files, no display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path, dpi: int) -> pathlib.Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return pathlib.Path(path)
+
+
+def plot_curves(metrics: dict, path: pathlib.Path) -> pathlib.Path:
+    """PNG of the losses, the Jacobian-norm estimate and evaluation over steps."""
+    plt = pyplot()
 
     train_rows, eval_rows = metrics["train"], metrics["eval"]
     panels = [k for k in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq") if train_rows and k in train_rows[0]]
@@ -49,7 +63,4 @@ def plot_curves(metrics: dict, path: pathlib.Path) -> pathlib.Path:
         ax.set_title(f"eval {score}" + (" (%)" if score == "success" else ""))
         ax.set_xlabel("step")
     fig.suptitle(f"{metrics['config']['loss']['variant']} on {metrics['dataset']}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 110)

@@ -19,6 +19,7 @@ import statistics
 
 import numpy as np
 
+from torchrl_pql.report import pyplot, save_figure
 from torchrl_pql.sweep import Run, Sweep
 
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
@@ -221,10 +222,7 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
 
 def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
     """Three panels: IQM and mean with CIs, performance profiles, IQM curves with bands."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     across = result["across_tasks"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
@@ -253,18 +251,12 @@ def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
     axes[2].set_xlabel("gradient steps")
     axes[2].set_ylabel("IQM success (%)")
     fig.suptitle(title or ", ".join(result["tasks"]), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 120)
 
 
 def plot_table(result: dict, path: pathlib.Path) -> pathlib.Path:
     """The Markdown table as an image (for slides and issues)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     lines = to_markdown(result).splitlines()
     first = next(i for i, line in enumerate(lines) if line.startswith("| "))
@@ -278,10 +270,7 @@ def plot_table(result: dict, path: pathlib.Path) -> pathlib.Path:
     table = ax.table(cellText=body, colLabels=header, loc="center", cellLoc="center")
     table.auto_set_font_size(False)
     table.set_fontsize(7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, 150)
 
 
 def write(result: dict, prefix: pathlib.Path, title: str = "Learning quality") -> list[pathlib.Path]:

@@ -69,7 +69,7 @@ class Run:
 
     @property
     def name(self) -> str:
-        return re.sub(r"[^A-Za-z0-9.=_-]+", "_", self.spec).replace("+", "_") + f"-seed{self.seed}"
+        return re.sub(r"[^A-Za-z0-9.=_-]+", "_", self.spec) + f"-seed{self.seed}"
 
     @property
     def group(self) -> str:

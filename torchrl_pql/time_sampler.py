@@ -123,11 +123,8 @@ class BetaTimeSampler(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes times and weights of shape ``[*batch_size, 1]`` into ``tensordict``."""
-        device = tensordict.device
-        time, weight = self.sample((*tensordict.batch_size, 1), device=device)
-        tensordict.set(self.out_keys[0], time)
-        tensordict.set(self.out_keys[1], weight)
-        return tensordict
+        time, weight = self.sample((*tensordict.batch_size, 1), device=tensordict.device)
+        return tensordict.set(self.out_keys[0], time).set(self.out_keys[1], weight)
 
     def extra_repr(self) -> str:
         return f"alpha={self.alpha}, beta={self.beta}, weighting={self.weighting!r}"

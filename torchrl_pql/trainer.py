@@ -228,14 +228,16 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> Offli
     loss = build_loss(cfg, dataset)
     optimizer = build_optimizer(cfg, loss)
     logger = make_logger(cfg, run_dir)
-    rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
     with warnings.catch_warnings():
         # torchrl 0.15 announces its default optimizer hook will become an OptimizationStepper
-        # (which we use, see GuardedOptimizationStepper) and calls SAC-based trainers experimental.
+        # (which we use: UpdateStepper) and calls SAC-based trainers experimental.
         warnings.filterwarnings("ignore", "(The 'optimizer' hook stage|OptimizerHook will be replaced)", FutureWarning)
         warnings.filterwarnings("ignore", "SACTrainer is an experimental", UserWarning)
-        trainer = _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log)
-    return trainer
+        return _build_trainer(cfg, dataset, loss, optimizer, logger, _rotation(cfg, run_dir), log)
+
+
+def _rotation(cfg: PQLConfig, run_dir: pathlib.Path) -> BestCheckpointRotation:
+    return BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
 
 
 def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLTrainer:
@@ -405,7 +407,7 @@ def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, 
     data_dir = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
     dataset = load_dataset(cfg.data.dataset, data_dir=data_dir, task=cfg.data.task)
     loss = build_loss(cfg, dataset)
-    rotation = BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
+    rotation = _rotation(cfg, run_dir)
     checkpoint = VerifiedCheckpoint(loss_module=loss)
     if best:
         path = rotation.best()
