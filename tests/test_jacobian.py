@@ -33,12 +33,6 @@ def assert_unbiased(reg, fn, x, exact, draws=2000):
     assert (z.abs() < 5).all(), z
 
 
-def naive_square(fn, x, probe):
-    z = torch.randn_like(x) if probe == "gaussian" else torch.randint(0, 2, x.shape).to(x) * 2 - 1
-    _, jz = torch.func.jvp(fn, (x,), (z,))
-    return (z * jz).sum(-1).detach().square()
-
-
 def test_exact_matches_autograd_jacobian():
     _, fn, x = random_field()
     jac = per_sample_jacobian(fn, x)
@@ -66,13 +60,24 @@ def test_hutchinson_divergence_is_unbiased(probe):
     exact = JacobianRegularizer(estimator="exact", penalty="divergence")(fn, x).detach()
     torch.manual_seed(3)
     assert_unbiased(JacobianRegularizer(num_probes=2, probe=probe, penalty="divergence"), fn, x, exact)
-    # The naive single-probe square (z^T J z)^2 is biased upwards; the test detects it.
-    naive = JacobianRegularizer(num_probes=2, probe=probe, penalty="divergence")
-    naive.num_probes = 1
-    with pytest.raises(AssertionError):
-        naive_draws = naive_square(fn, x.repeat(2000, 1), probe).view(2000, -1)
-        z = (naive_draws.mean(0) - exact) / (naive_draws.std(0) / 2000**0.5 + 1e-12)
-        assert (z.abs() < 5).all()
+
+
+@pytest.mark.parametrize("num_probes", [2, 3])
+def test_hutchinson_divergence_is_the_mean_over_pairs_of_distinct_probes(num_probes):
+    # The estimate is the mean of q_i q_j over the ordered pairs i != j of the probes' q = z^T J z
+    # (q_1 q_2 for two probes), the same probes replayed from the seed and J from autograd: never a
+    # square of one probe's q, whose mean is (tr J)^2 + 2 ||J_sym||_F^2, biased upwards.
+    _, fn, x = random_field()
+    reg = JacobianRegularizer(num_probes=num_probes, penalty="divergence")
+    torch.manual_seed(4)
+    estimate = reg(fn, x).detach()
+    torch.manual_seed(4)
+    probes = torch.randn(num_probes, *x.shape)
+    jac = per_sample_jacobian(fn, x)  # [B, d, d]
+    q = torch.einsum("pbi,bij,pbj->pb", probes, jac, probes)
+    pairs = [q[i] * q[j] for i in range(num_probes) for j in range(num_probes) if i != j]
+    torch.testing.assert_close(estimate, torch.stack(pairs).mean(0))
+    assert not torch.allclose(estimate, q.square().mean(0))
 
 
 def test_value_is_the_forward_pass_and_penalty_is_differentiable():
@@ -167,9 +172,36 @@ def test_mlp_jvp_equals_torch_func_jvp(approximate, probes):
 def test_mlp_jvp_declines_other_layers():
     from torchrl_pql.jacobian import supports_mlp_jvp
 
-    assert not supports_mlp_jvp(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 2)))
+    assert not supports_mlp_jvp(nn.Sequential(nn.Linear(3, 4), nn.Tanh(), nn.Linear(4, 2)))
+    assert not supports_mlp_jvp(nn.Sequential(nn.Linear(3, 4), nn.LayerNorm([2, 2]), nn.Linear(4, 2)))  # not the last dim alone
     assert not supports_mlp_jvp(nn.Sequential(nn.GELU(), nn.Linear(3, 2)))
     assert not supports_mlp_jvp(nn.Linear(3, 2))
+
+
+@pytest.mark.parametrize("affine", [True, False])
+def test_mlp_jvp_through_layer_norm_has_the_true_gradient_where_torch_does_not(affine):
+    """torch 2.13 differentiates its own JVP of layer_norm wrongly (forward mode and the
+    double-backward trick agree with each other, not with finite differences or jacrev);
+    mlp_jvp's LayerNorm tangent, in plain ops, has the true gradient."""
+    from torch.func import jacrev, jvp
+
+    from torchrl_pql.jacobian import mlp_jvp, supports_mlp_jvp
+
+    torch.manual_seed(0)
+    obs, d, rows = 3, 2, 6
+    net = nn.Sequential(nn.Linear(obs + d, 8), nn.LayerNorm(8, elementwise_affine=affine), nn.GELU(), nn.Linear(8, d)).double()
+    assert supports_mlp_jvp(net)
+    s, a, z = torch.randn(rows, obs, dtype=torch.float64), torch.randn(rows, d, dtype=torch.float64), torch.randn(1, rows, d, dtype=torch.float64)
+    fn = lambda x: net(torch.cat([s, x], -1))
+    weight = net[0].weight
+    value, jz = mlp_jvp(net, torch.cat([s, a], -1), z, slice(obs, obs + d))
+    torch.testing.assert_close(jz[0], jvp(fn, (a,), (z[0],))[1])  # the same tangent
+    ours = torch.autograd.grad(jz.square().sum(), weight)[0]
+    per_row = lambda i: jacrev(lambda x: net(torch.cat([s[i], x], -1)))(a[i]) @ z[0, i]
+    true = torch.autograd.grad(sum(per_row(i).square().sum() for i in range(rows)), weight)[0]
+    torch.testing.assert_close(ours, true)
+    forward_mode = torch.autograd.grad(jvp(fn, (a,), (z[0],))[1].square().sum(), weight)[0]
+    assert not torch.allclose(forward_mode, true, atol=1e-4)  # torch's own: fails when torch is mended
 
 
 def test_fn_jvp_method_is_used_and_none_falls_back():
@@ -224,7 +256,7 @@ def test_pql_says_when_the_penalty_takes_the_slow_path(batch):
     from torchrl_pql import PQLLoss
 
     obs, act = batch["observation"].shape[-1], batch["action"].shape[-1]
-    flow = FlowMatchingPolicy(nn.Sequential(nn.Linear(obs + act + 1, 16), nn.LayerNorm(16), nn.Linear(16, act)), act, 10,
+    flow = FlowMatchingPolicy(nn.Sequential(nn.Linear(obs + act + 1, 16), nn.Tanh(), nn.Linear(16, act)), act, 10,
                               in_keys=["observation"], out_keys=["action"])
     actor = OneStepPolicy(nn.Linear(obs + act, act), act, in_keys=["observation"], out_keys=["action"])
     critics = [TensorDictModule(MLP(in_features=obs + act, out_features=1, num_cells=[16]), in_keys=["observation", "action"],
@@ -232,7 +264,7 @@ def test_pql_says_when_the_penalty_takes_the_slow_path(batch):
                for _ in range(2)]
     loss = PQLLoss(flow, actor, critics)
     loss.make_value_estimator(gamma=0.99)
-    with pytest.warns(RuntimeWarning, match="not a hook-free Linear/GELU MLP.*torch.func.jvp"):
+    with pytest.warns(RuntimeWarning, match="not a hook-free Linear/GELU/LayerNorm MLP.*torch.func.jvp.*layer_norm is wrong"):
         loss(batch)
 
 

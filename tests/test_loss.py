@@ -42,11 +42,17 @@ def test_each_loss_reaches_only_its_network(networks, batch, key, time, penalty)
 
 
 def test_every_parameter_gets_a_gradient_targets_none(networks, batch):
+    # Not just a gradient slot: a finite, non-zero gradient for every parameter, each of the two
+    # stacked critics' included (a term cut from the graph, or one critic left out of the critic
+    # loss, leaves zeros), and none for the target critics.
     loss = make_loss(networks)
     out = loss(batch)
     sum(out[k] for k in loss.out_keys).backward()
     for name, param in loss.named_parameters():
-        assert param.grad is not None, name
+        assert param.grad is not None and torch.isfinite(param.grad).all(), name
+        slices = param.grad if name.startswith("qvalue_network_params") else [param.grad]  # [2, ...]: one per critic
+        assert len(slices) == (2 if name.startswith("qvalue") else 1)
+        assert all(g.abs().sum() > 0 for g in slices), f"{name} got a zero gradient"
     for name, param in loss.target_qvalue_network_params.items(True, True):
         assert param.grad is None and not param.requires_grad, name
 
@@ -102,7 +108,14 @@ def test_beta_time_changes_only_the_flow_term(networks, batch):
         assert torch.equal(ours, theirs) == (method != "flow_loss"), method
 
 
-@pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
+def _jvp(loss, observation, point, time, tangent, create_graph=False):
+    """``J tangent`` of the velocity at ``point``, by double backward through plain forward calls
+    (torch.autograd.functional.jvp: neither torch.func.jvp nor the package's mlp_jvp)."""
+    return torch.autograd.functional.jvp(lambda a: _velocity(loss, observation, a, time), point, tangent,
+                                         create_graph=create_graph)[1]
+
+
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
 def test_reductions(networks, batch, reduction):
     per_sample = make_loss(networks, reduction="none")
     loss = make_loss(networks, reduction=reduction)
@@ -113,21 +126,52 @@ def test_reductions(networks, batch, reduction):
     out = loss(batch.clone())
     for key in loss.out_keys:  # the same per-sample terms, reduced as asked
         assert rows[key].shape == batch.batch_size, key
-        expected = {"none": rows[key], "mean": rows[key].mean(), "sum": rows[key].sum()}[reduction]
-        assert out[key].shape == expected.shape, key
+        expected = {"mean": rows[key].mean(), "sum": rows[key].sum()}[reduction]
+        assert out[key].shape == expected.shape == (), key
         torch.testing.assert_close(out[key], expected, msg=key)
 
 
-def test_reduction_consistency(networks, batch):
-    per_sample = make_loss(networks, reduction="none")
-    mean = make_loss(networks, reduction="mean")
-    mean.load_state_dict(per_sample.state_dict())
-    torch.manual_seed(0)
-    a = per_sample(batch.clone())
-    torch.manual_seed(0)
-    b = mean(batch.clone())
-    for key in per_sample.out_keys:
-        torch.testing.assert_close(a[key].mean(), b[key]), key
+def test_reduction_none_gives_each_sample_its_own_terms(networks, batch):
+    # loss_flow and loss_pde row by row by hand (eq. 11; lambda / d ||J z||^2 at the penalty's own
+    # uniform-time interpolant), in forward's order of draws; the actor and critic rows are each
+    # their own sample's: changing sample 5 changes row 5 alone.
+    loss = make_loss(networks, reduction="none")
+    torch.manual_seed(8)
+    out = loss(batch.clone())
+    torch.manual_seed(8)
+    action, observation = batch["action"], batch["observation"]
+    flow, *_ = _flow_by_hand(loss, action, observation)
+    noise = torch.randn_like(action)
+    time = torch.rand_like(action[..., :1])
+    probe = torch.randn(1, *action.shape)[0]
+    penalty = _jvp(loss, observation, (1 - time) * noise + time * action, time, probe).square().sum(-1)
+    torch.testing.assert_close(out["loss_flow"], flow)
+    torch.testing.assert_close(out["loss_pde"], 0.015 / ACT * penalty)
+    assert out["loss_flow"].shape == out["loss_pde"].shape == (BATCH_ROWS,)
+    changed = batch.clone()
+    changed["observation"][5] += 1.0
+    changed["next", "reward"][5] += 1.0
+    torch.manual_seed(8)
+    other = loss(changed)
+    for key in loss.out_keys:
+        differs = (other[key] != out[key]).nonzero().flatten().tolist()
+        assert differs == [5], (key, differs)
+
+
+def test_diagnostics_are_batch_means_whatever_the_reduction(networks, batch):
+    # jacobian_norm_sq and time_weight are means over the batch in every reduction (a "sum"
+    # loss does not report a 16 times larger ||J||^2); the loss terms follow the reduction.
+    losses = {r: make_loss(networks, reduction=r) for r in ("none", "mean", "sum")}
+    outs = {}
+    for reduction, loss in losses.items():
+        torch.manual_seed(0)
+        outs[reduction] = loss(batch.clone())
+    for key in ("jacobian_norm_sq", "time_weight"):
+        assert outs["none"][key].shape == (), key
+        assert torch.equal(outs["none"][key], outs["mean"][key]) and torch.equal(outs["sum"][key], outs["mean"][key]), key
+    torch.testing.assert_close(outs["mean"]["loss_pde"], 0.015 / ACT * outs["sum"]["jacobian_norm_sq"])
+    torch.testing.assert_close(outs["sum"]["loss_pde"], BATCH_ROWS * 0.015 / ACT * outs["sum"]["jacobian_norm_sq"])
+    torch.testing.assert_close(outs["none"]["loss_pde"].mean() * ACT / 0.015, outs["none"]["jacobian_norm_sq"])
 
 
 def test_state_dict_round_trip(networks, batch):
@@ -143,10 +187,26 @@ def test_state_dict_round_trip(networks, batch):
 
 
 def test_reset_parameters(networks, batch):
+    # Every element of every Linear weight and bias of the flow, the actor and both critics is
+    # redrawn (torch's default init: biases too); LayerNorm's ones and zeros and the action
+    # bounds stay; the two critics stay distinct.
     loss = make_loss(networks)
-    before = loss.flow_policy_params.clone()
+    before = {k: v.detach().clone() for k, v in loss.state_dict().items()}
     loss.reset_parameters_recursive()
-    assert not (before == loss.flow_policy_params).all()
+    after = loss.state_dict()
+    flow, actor, critics = networks
+    checked = 0
+    for group, network in (("flow_policy_params", flow), ("actor_network_params", actor), ("qvalue_network_params", critics[0])):
+        linear = {name for name, module in network.named_modules() if isinstance(module, torch.nn.Linear)}
+        for key in [k for k in before if k.startswith(group + ".")]:
+            if key[len(group) + 1:].rsplit(".", 1)[0] in linear:
+                assert (before[key] != after[key]).all(), f"{key}: not every element was redrawn"
+                checked += 1
+            else:
+                assert torch.equal(before[key], after[key]), f"{key} changed"
+    assert checked == 6 + 6 + 6  # three Linear layers (weight, bias) per network
+    critic = after["qvalue_network_params.module.network.0.weight"]
+    assert not torch.equal(critic[0], critic[1])
 
 
 def test_set_keys(networks):
@@ -188,15 +248,22 @@ def test_input_only_gains_keys(networks, batch):
 
 
 def test_soft_update_attaches_and_moves_targets(networks, batch):
+    # One step of SoftUpdate(tau) moves every target to (1 - tau) target + tau critic, exactly,
+    # and touches nothing else (tau != 0.5, so that tau and 1 - tau cannot be confused).
     loss = make_loss(networks)
-    updater = SoftUpdate(loss, tau=0.5)
-    target = loss.target_qvalue_network_params.clone()
+    updater = SoftUpdate(loss, tau=0.25)
+    target = loss.target_qvalue_network_params.detach().clone()
     optim = torch.optim.Adam(loss.parameters(), 1e-2)
     out = loss(batch)
     sum(out[k] for k in loss.out_keys).backward()
     optim.step()
+    critics, others = loss.qvalue_network_params.detach().clone(), loss.flow_policy_params.detach().clone()
+    assert not (critics == target).all()  # the step moved the critics away from the targets
     updater.step()
-    assert not (target == loss.target_qvalue_network_params).all()
+    moved = loss.target_qvalue_network_params.detach()
+    for key in target.keys(True, True):
+        torch.testing.assert_close(moved[key], 0.75 * target[key] + 0.25 * critics[key], msg=str(key))
+    assert (loss.qvalue_network_params.detach() == critics).all() and (loss.flow_policy_params.detach() == others).all()
 
 
 def test_vmap_and_loop_critics_agree(networks, batch):
@@ -238,14 +305,29 @@ def test_variants(networks, batch, variant):
         assert torch.equal(out["loss_flow"], theirs["loss_flow"]) == same_flow, (variant, twin)
 
 
-def test_shared_and_uniform_time_both_give_gradients(networks, batch):
-    for time in ["uniform", "shared"]:
-        loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(weight=1.0, time=time))
-        loss(batch)["loss_pde"].backward()
-        # Weights only: the output bias does not enter the Jacobian.
-        grads = [p.grad for p in loss.flow_policy_params.values(True, True) if p.ndim == 2]
-        assert all(g is not None and torch.isfinite(g).all() for g in grads)
-        assert sum(g.abs().sum() for g in grads) > 0
+@pytest.mark.parametrize("time", ["uniform", "shared"])
+def test_shared_and_uniform_time_both_give_gradients(networks, batch, time):
+    # loss_pde and its gradient are the hand-built lambda / d mean ||J z||^2 (J z by double
+    # backward through plain forward calls) at forward's interpolant: its own uniform t and
+    # noise, or the flow term's Beta t and noise (shared); one Gaussian probe each.
+    loss = make_loss(networks, jacobian_regularizer=JacobianRegularizer(weight=1.0, time=time))
+    params = [p for p in loss.flow_policy_params.values(True, True) if p.requires_grad]
+    torch.manual_seed(6)
+    got = torch.autograd.grad(loss(batch.clone())["loss_pde"], params, allow_unused=True)
+    torch.manual_seed(6)
+    action, observation = batch["action"], batch["observation"]
+    noise = torch.randn_like(action)
+    t, _ = loss.time_sampler.sample(action[..., :1].shape)
+    if time == "uniform":
+        noise, t = torch.randn_like(action), torch.rand_like(action[..., :1])
+    probe = torch.randn(1, *action.shape)[0]
+    jz = _jvp(loss, observation, (1 - t) * noise + t * action, t, probe, create_graph=True)
+    hand = jz.square().sum(-1).mean() / ACT
+    want = torch.autograd.grad(hand, params, allow_unused=True)
+    for param, g, w in zip(params, got, want):
+        torch.testing.assert_close(torch.zeros_like(param) if g is None else g, torch.zeros_like(param) if w is None else w)
+        if param.ndim == 2:  # weights only: the output bias does not enter the Jacobian
+            assert g is not None and g.abs().sum() > 0
 
 
 def test_errors_name_the_fault(networks, batch):
@@ -386,9 +468,13 @@ def test_fast_mlp_jvp_matches_the_generic_path(networks, batch, settings, monkey
 
 
 
-def test_fast_jvp_declines_what_it_cannot_reproduce(batch):
-    # Pruning recomputes the weight in a forward pre-hook, which mlp_jvp would skip; LayerNorm
-    # is not a layer it knows. Both must take the generic path and so match a plain forward.
+def test_fast_jvp_declines_what_it_cannot_reproduce_and_takes_layer_norm(batch):
+    # Pruning recomputes the weight in a forward pre-hook, which mlp_jvp would skip: it must take the
+    # generic path. LayerNorm's tangent is mlp_jvp's own (torch 2.13 differentiates its JVP of
+    # layer_norm wrongly, tests/test_jacobian.py). Both match a plain forward: loss_flow and the exact
+    # penalty, rebuilt from calls of the network itself, and the penalty's gradient (LayerNorm's
+    # from per-row jacrev, which torch gets right).
+    from torch.func import jacrev
     from torch.nn.utils import prune
 
     from torchrl_pql.loss import _VelocityField
@@ -398,32 +484,67 @@ def test_fast_jvp_declines_what_it_cannot_reproduce(batch):
     prune.l1_unstructured(pruned[0].module.velocity_network[0], "weight", amount=0.5)
     torch.manual_seed(0)
     normed = make_pql_networks(OBS, ACT, hidden_sizes=[32, 32], actor_layer_norm=True)
+    action, observation = batch["action"], batch["observation"]
     for networks in (pruned, normed):
         loss = PQLLoss(*networks, jacobian_regularizer=JacobianRegularizer(estimator="exact", time="shared"))
         flow_td = batch.select("observation").clone()
         flow_td.set(loss.time_key, torch.rand(BATCH_ROWS, 1))
-        field = _VelocityField(loss, flow_td, batch["action"].shape)
+        field = _VelocityField(loss, flow_td, action.shape)
         with loss.flow_policy_params.to_module(loss.flow_policy):
-            assert field.jvp(batch["action"], torch.randn(1, *batch["action"].shape)) is None
+            assert (field.jvp(action, torch.randn(1, *action.shape)) is None) is (networks is pruned)
+        params = [p for p in loss.flow_policy_params.values(True, True) if p.requires_grad]
+        with_grad = networks is pruned
         torch.manual_seed(1)
         out = loss(batch.clone())
-        assert torch.isfinite(out["loss_pde"])
+        torch.manual_seed(1)
+        noise = torch.randn_like(action)
+        time, weight = loss.time_sampler.sample(action[..., :1].shape)
+        a_t = (1 - time) * noise + time * action
+        flow = (weight.squeeze(-1) * (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean(-1)).mean()
+        norms = sum(_jvp(loss, observation, a_t, time, e.expand_as(action), create_graph=with_grad).square().sum(-1)
+                    for e in torch.eye(ACT))
+        torch.testing.assert_close(out["loss_flow"], flow)
+        torch.testing.assert_close(out["jacobian_norm_sq"], norms.mean())
+        if not with_grad:  # LayerNorm: the true gradient, ||J||_F^2 of each row by jacrev
+            norms = torch.stack([jacrev(lambda x, i=i: _velocity(loss, observation[i:i + 1], x[None], time[i:i + 1])[0])(a_t[i])
+                                 .square().sum() for i in range(BATCH_ROWS)])
+        got = torch.autograd.grad(out["loss_pde"], params, allow_unused=True)  # pruned: weight_orig's, through the mask
+        want = torch.autograd.grad(0.015 / ACT * norms.mean(), params, allow_unused=True)
+        for param, g, w in zip(params, got, want):
+            torch.testing.assert_close(torch.zeros_like(param) if g is None else g, torch.zeros_like(param) if w is None else w)
 
 
 def test_every_public_fqlloss_method_keeps_its_contract(networks, batch):
+    # Against FQLLoss with the same weights and draws: actor_loss and qvalue_loss give FQL's values
+    # and metadata (PQL changes the flow term only); flow_loss has FQL's form and, without a time
+    # sampler, its value; pde_loss is lambda / d times its jacobian_norm_sq; forward adds keys only.
     loss = make_loss(networks)
     reference = FQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
     reference.make_value_estimator(gamma=0.99)
+    reference.load_state_dict(loss.state_dict())
+    uniform = make_loss(networks, time_sampler=None)
+    uniform.load_state_dict(loss.state_dict())
     for method in ("flow_loss", "actor_loss", "qvalue_loss"):
-        ours, theirs = getattr(loss, method)(batch.clone()), getattr(reference, method)(batch.clone())
+        torch.manual_seed(9)
+        ours = getattr(loss if method != "flow_loss" else uniform, method)(batch.clone())
+        torch.manual_seed(9)
+        theirs = getattr(reference, method)(batch.clone())
         assert type(ours) is type(theirs), method
         if isinstance(ours, tuple):
-            assert len(ours) == len(theirs) and isinstance(ours[0], torch.Tensor) and isinstance(ours[1], dict), method
-            assert set(theirs[1]) <= set(ours[1]), method
-    assert isinstance(loss(batch.clone()), TensorDict) and set(reference(batch.clone()).keys()) < set(loss(batch.clone()).keys())
-    assert loss.make_value_estimator(gamma=0.9) is loss
+            assert len(ours) == len(theirs) == 2 and isinstance(ours[1], dict), method
+            assert set(ours[1]) == set(theirs[1]), method
+            for key in theirs[1]:
+                assert torch.equal(ours[1][key], theirs[1][key]), (method, key)
+            ours, theirs = ours[0], theirs[0]
+        assert ours.shape == () and torch.equal(ours, theirs), method
+    torch.manual_seed(9)
+    assert not torch.equal(loss.flow_loss(batch.clone()), uniform.flow_loss(batch.clone()))  # Beta time does change it
+    ours, theirs = loss(batch.clone()), reference(batch.clone())
+    assert isinstance(ours, TensorDict) and set(ours.keys()) - set(theirs.keys()) == {"loss_pde", "jacobian_norm_sq", "time_weight"}
+    assert loss.make_value_estimator(gamma=0.9) is loss and loss.value_estimator.gamma == 0.9
     loss_pde, metadata = loss.pde_loss(batch.clone())
-    assert loss_pde.shape == () and set(metadata) == {"jacobian_norm_sq"}
+    assert loss_pde.shape == () and set(metadata) == {"jacobian_norm_sq"} and not metadata["jacobian_norm_sq"].requires_grad
+    torch.testing.assert_close(loss_pde, 0.015 / ACT * metadata["jacobian_norm_sq"])
     with pytest.raises(RuntimeError, match="no jacobian_regularizer"):
         make_loss(networks, jacobian_regularizer=None).pde_loss(batch)
 
@@ -431,6 +552,16 @@ def test_every_public_fqlloss_method_keeps_its_contract(networks, batch):
 def _velocity(loss, observation, action, time):
     with loss.flow_policy_params.to_module(loss.flow_policy):
         return loss.flow_policy.module.velocity(observation, action, time)
+
+
+def _flow_by_hand(loss, action, observation):
+    """Eq. 11 per row from the loss's draws in its order (x0, then t ~ Beta(3, 3)): ``w_t mean_d
+    (u(s, a_t, t) - (a - x0))^2`` with ``w_t = 30 t^3 (1 - t)``, and ``a_t``, ``t``, ``x0``."""
+    noise = torch.randn_like(action)
+    time, _ = loss.time_sampler.sample(action[..., :1].shape)
+    a_t = (1 - time) * noise + time * action
+    weight = 30 * time.squeeze(-1) ** 3 * (1 - time.squeeze(-1))
+    return weight * (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean(-1), a_t, time, noise
 
 
 def test_flow_loss_is_equation_11_rebuilt_by_hand(networks, batch):
@@ -441,15 +572,12 @@ def test_flow_loss_is_equation_11_rebuilt_by_hand(networks, batch):
     got = loss.flow_loss(batch)
     torch.manual_seed(3)
     action, observation = batch["action"], batch["observation"]
-    noise = torch.randn_like(action)
-    time, _ = loss.time_sampler.sample(action[..., :1].shape)
-    a_t = (1 - time) * noise + time * action
-    weight = 30 * time.squeeze(-1) ** 3 * (1 - time.squeeze(-1))
-    expected = (weight * (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean(-1)).mean()
+    rows, a_t, time, noise = _flow_by_hand(loss, action, observation)
+    expected = rows.mean()
     torch.testing.assert_close(got, expected)
     assert not torch.allclose(got, (_velocity(loss, observation, a_t, time) - (action - noise)).square().mean())
     beta = torch.distributions.Beta(3.0, 3.0)
-    assert beta.log_prob(time).exp().mul(time / (1 - time)).squeeze(-1).allclose(weight, rtol=1e-4)
+    assert beta.log_prob(time).exp().mul(time / (1 - time)).squeeze(-1).allclose(30 * time.squeeze(-1) ** 3 * (1 - time.squeeze(-1)), rtol=1e-4)
 
 
 @pytest.mark.parametrize("target", ["velocity", "endpoint"])

@@ -15,7 +15,7 @@ BetaTimeSampler(alpha=3.0, beta=None, weighting="paper")
     or ``none``
 
 JacobianRegularizer(weight=0.015, num_probes=1, estimator="hutchinson", probe="gaussian", penalty="frobenius", time="uniform", batch_fraction=1.0, per_coordinate=True, warmup_steps=0)
-    the penalty; the JVP of Linear/GELU velocity MLPs (``nn.Sequential`` or torchrl's ``MLP``)
+    the penalty; the JVP of Linear/GELU/LayerNorm velocity MLPs (``nn.Sequential`` or torchrl's ``MLP``)
     is plain autograd ops (``mlp_jvp``, equal to ``torch.func.jvp``, compilable); other networks
     use ``torch.func.jvp``, with a warning
 

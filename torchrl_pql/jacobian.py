@@ -87,7 +87,7 @@ class JacobianRegularizer(nn.Module):
     row of its batch independently (no batch norm), as an MLP does. If it has a
     method ``jvp(x, tangents)`` returning ``(fn(x), J tangents)`` (or ``None``
     where it cannot), that is used instead of :func:`torch.func.jvp`: PQLLoss
-    gives its velocity field one for plain Linear/GELU MLPs (:func:`mlp_jvp`).
+    gives its velocity field one for plain Linear/GELU/LayerNorm MLPs (:func:`mlp_jvp`).
     """
 
     def __init__(
@@ -295,8 +295,8 @@ def supports_mlp_jvp(network: nn.Module) -> bool:
     """Whether :func:`mlp_jvp` computes exactly what calling ``network`` does: an
     ``nn.Sequential`` whose forward is Sequential's (torchrl's ``MLP`` included, which
     only adds concatenation of several inputs and an optional reshape) of plain
-    ``nn.Linear`` and ``nn.GELU`` layers that starts with a Linear, with no hooks
-    (:func:`has_hooks`; parametrized layers are subclasses, so they are declined)."""
+    ``nn.Linear``, ``nn.GELU`` and last-dimension ``nn.LayerNorm`` layers that starts with a Linear,
+    with no hooks (:func:`has_hooks`; parametrized layers are subclasses, so they are declined)."""
     from torchrl.modules import MLP
 
     sequential_forward = type(network).forward is nn.Sequential.forward or (
@@ -307,7 +307,8 @@ def supports_mlp_jvp(network: nn.Module) -> bool:
         and sequential_forward
         and len(network) > 0
         and type(network[0]) is nn.Linear
-        and all(type(layer) in (nn.Linear, nn.GELU) and not has_hooks(layer) for layer in network)
+        and all((type(layer) in (nn.Linear, nn.GELU) or type(layer) is nn.LayerNorm and len(layer.normalized_shape) == 1)
+                and not has_hooks(layer) for layer in network)
         and not has_hooks(network)
     )
 
@@ -315,15 +316,17 @@ def supports_mlp_jvp(network: nn.Module) -> bool:
 def mlp_jvp(
     network: nn.Sequential, inputs: torch.Tensor, tangents: torch.Tensor, columns: slice
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Forward-mode JVP of a Linear/GELU MLP, written as ordinary autograd ops.
+    """Forward-mode JVP of a Linear/GELU/LayerNorm MLP, written as ordinary autograd ops.
 
     The tangent enters only the input ``columns`` (the noisy action inside the
     concatenated ``(s, a_t, t)``), so the first layer's tangent is a matmul
     with those columns of its weight alone. Each later Linear maps the tangent
     by its weight (no bias); each GELU multiplies it by ``GELU'`` of its
-    pre-activation (``aten.gelu_backward``, differentiable twice). The result
-    equals :func:`torch.func.jvp`'s (bit for bit with one tangent, to rounding
-    with several), and its backward is the same arithmetic,
+    pre-activation (``aten.gelu_backward``, differentiable twice); each LayerNorm maps it by its
+    derivative, ``w * (dh - mean(dh) - h^ mean(h^ dh)) / sigma``, from plain ops (torch 2.13
+    differentiates its own JVP of ``layer_norm`` wrongly, by forward or double-backward mode,
+    ``tests/test_jacobian.py``). The result equals :func:`torch.func.jvp`'s (bit for bit with one
+    tangent and no LayerNorm, to rounding otherwise), and its backward is the same arithmetic,
     without forward-mode AD's overhead (about 1.4-1.8x faster for the JVP and its
     backward on the project's CPU) and compilable by inductor.
 
@@ -342,6 +345,15 @@ def mlp_jvp(
             weight = layer.weight[:, columns] if index == 0 else layer.weight
             tangent = tangent @ weight.T
             hidden = F.linear(hidden, layer.weight, layer.bias)
+        elif isinstance(layer, nn.LayerNorm):
+            centred = hidden - hidden.mean(-1, keepdim=True)
+            inv_std = torch.rsqrt(centred.square().mean(-1, keepdim=True) + layer.eps)
+            normed = centred * inv_std
+            tangent = tangent - tangent.mean(-1, keepdim=True)
+            tangent = (tangent - normed * (normed * tangent).mean(-1, keepdim=True)) * inv_std
+            if layer.weight is not None:
+                tangent = tangent * layer.weight
+            hidden = layer(hidden)
         else:
             if tangent.shape[0] == 1:
                 tangent = torch.ops.aten.gelu_backward(tangent[0], hidden, approximate=layer.approximate).unsqueeze(0)

@@ -280,7 +280,7 @@ class _VelocityField:
 
     Call it inside the flow policy's ``to_module`` context. ``jvp`` is the fast
     path :class:`JacobianRegularizer` takes when the velocity operator is a bare
-    :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU MLP (what
+    :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU/LayerNorm MLP (what
     :func:`make_pql_networks` builds); it returns ``None`` otherwise (observation
     encoders, LayerNorm, custom networks), and :func:`torch.func.jvp` is used.
     """
@@ -302,7 +302,7 @@ class _VelocityField:
                              "not a TensorDictModule over a FlowMatchingModel")
         if has_hooks(operator) or has_hooks(model) or not supports_mlp_jvp(model.velocity_network):
             return _slow_jvp(f"the velocity network ({type(model.velocity_network).__name__}) is not a hook-free "
-                             "Linear/GELU MLP")
+                             "Linear/GELU/LayerNorm MLP")
         observation = self.flow_td.get(operator.in_keys[0])
         time = self.flow_td.get(self.loss.time_key)
         if observation.shape[:-1] != self.shape[:-1] or time.shape != (*self.shape[:-1], 1):
@@ -317,7 +317,8 @@ class _VelocityField:
 def _slow_jvp(reason: str) -> None:
     """Says (once per reason) that the Jacobian penalty takes ``torch.func.jvp``: slower, and left
     out of ``torch.compile``."""
-    warnings.warn(f"PQLLoss: {reason}, so the Jacobian penalty uses torch.func.jvp (slower, not compiled)", RuntimeWarning)
+    warnings.warn(f"PQLLoss: {reason}, so the Jacobian penalty uses torch.func.jvp (slower, not compiled; its gradient "
+                  "through a layer_norm is wrong in torch 2.13)", RuntimeWarning)
     return None
 
 
