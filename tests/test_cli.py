@@ -377,6 +377,25 @@ def test_load_policy_rolls_out_what_eval_evaluates(tiny_run, capsys):
     assert episode["next", "reward"].sum().item() == pytest.approx(result["return"], abs=1e-4)
     assert 100.0 * episode["next", "success"][-1].item() == result["success"]
     env.close()
+    # the first episode eval plays (the reset after torchrl's seeded one and one more), and the second
+    # noise draw of the seed's generator (the Evaluator spends one): what tells the episodes apart here
+    import numpy as np
+
+    from torchrl_pql.data import load_dataset
+
+    cfg = json.loads((run / "config.json").read_text())
+    dataset = load_dataset(cfg["data"]["dataset"], data_dir=cfg["data"]["data_dir"])
+    raw = dataset.make_env()
+    raw.reset(seed=3)
+    raw.reset()
+    first, _ = raw.reset()
+    np.testing.assert_array_equal(episode["observation"][0].numpy(), first.astype(np.float32))
+    generator = torch.Generator().manual_seed(3)
+    torch.randn(dataset.action_dim, generator=generator)
+    with torch.no_grad():
+        unit = policy.module(episode["observation"][:1], torch.randn(1, dataset.action_dim, generator=generator))
+    low, high = torch.as_tensor(dataset.action_low).float(), torch.as_tensor(dataset.action_high).float()
+    torch.testing.assert_close(episode["action"][:1], low + (unit + 1) * (high - low) / 2)
     # (an untrained policy scores 0% and -200 whatever it does:) the rollout itself is the seed's
     for seed, same in ((3, True), (4, False)):
         again_policy, again_env = torchrl_pql.load_policy(run, seed=seed, return_env=True)

@@ -430,8 +430,9 @@ def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, re
 
     With ``return_env=True`` it returns ``(policy, env)``: the dataset's environment as a torchrl
     env seeded ``seed``, whose torchrl ``ActionScaling`` maps the policy's actions to the
-    environment's own bounds (``env.rollout(1000, policy)`` runs one episode; the environment
-    ends it at its step limit). ``best`` takes the best-evaluated checkpoint instead of the newest.
+    environment's own bounds (``env.rollout(1000, policy)`` runs one episode, the first one
+    ``torchrl-pql eval --seed`` plays; the environment ends it at its step limit). ``best`` takes
+    the best-evaluated checkpoint instead of the newest.
 
         >>> policy, env = torchrl_pql.load_policy("runs/a", return_env=True)  # doctest: +SKIP
         >>> episode = env.rollout(1000, policy)                                # doctest: +SKIP
@@ -443,7 +444,12 @@ def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, re
     policy = EvalPolicy(loss.actor_network, seed=seed).eval()
     if not return_env:
         return policy
-    return policy, make_torchrl_env(dataset, seed=seed)[0]
+    env = make_torchrl_env(dataset, seed=seed)[0]
+    # torchrl 0.15's Evaluator resets its env once more and draws the policy's noise once before its
+    # first episode: done here too, so that a rollout plays that episode
+    env.reset()
+    torch.randn(policy.module.action_dim, generator=policy.generator)
+    return policy, env
 
 
 def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool = False, data_dir=None, progress: bool = False,
