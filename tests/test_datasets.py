@@ -441,23 +441,61 @@ def test_minari_family_round_trip(minari_families, family):
         assert f"a dict, flattened in the order {', '.join('/'.join(k) for k in keys)}" in data.summary()
 
 
+def rollout_by_hand(actor, make_env, keys, *, seed):
+    """One episode as ``torchrl-pql eval --seed`` plays it, written with gymnasium alone: the
+    environment reset with ``seed`` (torchrl's set_seed), then twice more, and one noise draw
+    spent (torchrl 0.15's Evaluator resets its collector's env twice and calls the policy once
+    before the first episode); per step the observation (a dict flattened in ``keys``' order) in
+    float32, fresh noise from a generator seeded ``seed``, the action clip(mu(s, z)) mapped from
+    [-1, 1] to the action space's bounds. Returns the float32 rewards' sum and the episode length."""
+    env = make_env()
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    env.reset(seed=seed)
+    env.reset()
+    observation, _ = env.reset()
+    generator, total, steps = torch.Generator().manual_seed(seed), 0.0, 0
+    torch.randn(actor.action_dim, generator=generator)
+
+    def leaf(obs, path):
+        return np.asarray(obs if not path else leaf(obs[path[0]], path[1:]), np.float64).reshape(-1)
+
+    while True:
+        flat = np.concatenate([leaf(observation, k) for k in keys]) if keys else np.asarray(observation)
+        with torch.no_grad():
+            noise = torch.randn(actor.action_dim, generator=generator)
+            unit = actor(torch.as_tensor(flat, dtype=torch.float32), noise).numpy().astype(np.float64)
+        observation, reward, terminated, truncated, _ = env.step((low + (unit + 1) * (high - low) / 2).astype(np.float32))
+        total, steps = total + float(np.float32(reward)), steps + 1
+        if terminated or truncated:
+            env.close()
+            return total, steps
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("family", list(FAMILIES))
 def test_minari_family_trains_and_evaluates_through_the_cli(minari_families, family, tmp_path, capsys):
+    # eval's return and episode length are those of the trained policy's episode, played by hand
+    # on the recovered environment (rollout_by_hand), not merely a finite number.
     import json
 
+    import torchrl_pql
+    from torchrl_pql._compat import import_gymnasium_robotics
     from torchrl_pql.cli import main
 
-    _, root = minari_families
-    dataset_id = FAMILIES[family][0]
+    datasets, root = minari_families
+    dataset_id, _, _, keys = FAMILIES[family]
     run = tmp_path / "run"
     args = ["train", f"minari:{dataset_id}", "--data-dir", str(root / "cli"), "--run-dir", str(run), "--hidden-sizes", "16", "16",
             "--batch-size", "32", "--log-interval", "2", "--no-progress", "--steps", "2", "--eval-interval", "2", "--eval-episodes", "1"]
     assert main(args) == 0
     assert "eval return" in capsys.readouterr().out
-    assert main(["eval", str(run), "--episodes", "1", "--data-dir", str(root / "cli")]) == 0
+    assert main(["eval", str(run), "--episodes", "1", "--seed", "7", "--data-dir", str(root / "cli")]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["step"] == 2 and 1 <= result["episode_length"] <= 25 and np.isfinite(result["return"])
+    actor = torchrl_pql.load_policy(run, data_dir=root / "cli").module  # the checkpoint's one-step actor
+    import_gymnasium_robotics()  # registers Adroit, AntMaze and Kitchen (with the joint-type shim)
+    total, steps = rollout_by_hand(actor, datasets[family].recover_environment, keys, seed=7)
+    assert result["episode_length"] == steps and result["return"] == pytest.approx(total, rel=1e-5, abs=1e-4)
 
 
 @pytest.mark.slow

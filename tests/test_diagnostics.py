@@ -58,8 +58,43 @@ def test_jacobian_norm_is_the_exact_one_at_the_interpolant():
     assert result["jacobian_norm_sq"][0] == pytest.approx(torch.stack([j.pow(2).sum() for j in jac]).mean().item(), rel=1e-5)
 
 
-def test_straightness_and_sensitivity_of_a_trained_free_flow_are_positive(tmp_path):
-    results = [dict(flow_diagnostics(_loss(), *_data()), run="r", variant=v, step=1, jacobian_weight=0.0) for v in ("pql", "fql")]
-    assert results[0]["straightness"] > 0 and results[0]["flow_noise_sensitivity"] > 0
-    assert plot(results, tmp_path / "d.png").stat().st_size > 1000
-    assert to_markdown(results).count("\n") == 4
+def test_straightness_and_noise_sensitivities_are_the_hand_computed_ones(tmp_path):
+    """On a free (untrained, nonlinear) flow: the Euler path of u(s, x_k, k / 10) from the seeded
+    x0, its straightness sum_k ||v_{k+1} - v_k||^2 (and over ||x_N - x0||^2), the clipped action's
+    error, and ||d x_N / d x0||_F^2 and ||d mu(s, z) / d z||_F^2 by torch.func's per-sample jacrev."""
+    loss, (observation, action) = _loss(), _data()
+    result = flow_diagnostics(loss, observation, action, times=(0.0, 0.5, 0.95), seed=4)
+    generator = torch.Generator().manual_seed(4)
+    noise, z = torch.randn(action.shape, generator=generator), torch.randn(action.shape, generator=generator)
+    with loss.flow_policy_params.to_module(loss.flow_policy):
+        model = loss.flow_policy.module
+
+        def path(o, x):  # one sample's velocities and endpoint
+            velocities = []
+            for k in range(10):
+                velocities.append(model.velocity(o, x, torch.full((*x.shape[:-1], 1), k / 10)))
+                x = x + velocities[-1] / 10
+            return torch.stack(velocities, -2), x
+
+        with torch.no_grad():
+            velocities, end = path(observation, noise)
+        flow_jac = torch.func.vmap(torch.func.jacrev(lambda o, x: path(o, x)[1], argnums=1))(observation, noise)  # [B, d, d]
+    with loss.actor_network_params.to_module(loss.actor_network):
+        mu = loss.actor_network.module
+        actor_jac = torch.func.vmap(torch.func.jacrev(lambda o, e: mu(o, e, clamp=False), argnums=1))(observation, z)
+    change = (velocities[:, 1:] - velocities[:, :-1]).square().sum((-1, -2))
+    assert result["straightness"] == pytest.approx(change.mean().item(), rel=1e-5)
+    assert result["straightness"] > 1e-3  # a free flow bends: the number is not the constant flow's 0
+    assert result["straightness_relative"] == pytest.approx((change.mean() / (end - noise).square().sum(-1).mean()).item(), rel=1e-5)
+    assert result["flow_noise_sensitivity"] == pytest.approx(flow_jac.square().sum((-1, -2)).mean().item(), rel=1e-5)
+    assert result["one_step_noise_sensitivity"] == pytest.approx(actor_jac.square().sum((-1, -2)).mean().item(), rel=1e-5)
+    assert result["action_mse"] == pytest.approx((end.clamp(-1, 1) - action).square().mean().item(), rel=1e-5)
+    results = [dict(result, run="r", variant=v, step=1, jacobian_weight=w) for v, w in (("pql", 0.015), ("fql", 0.0))]
+    png = plot(results, tmp_path / "d.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and int.from_bytes(png[16:20], "big") == 1560 and int.from_bytes(png[20:24], "big") == 432  # 13 x 3.6 in at 120 dpi
+    table = to_markdown(results).splitlines()
+    j, fit = result["jacobian_norm_sq"], result["flow_loss"]
+    assert table[2] == (f"| r | pql | 0.015 | 1 | {j[0]:.2f} / {j[1]:.2f} / {j[2]:.2f} | {fit[1]:.3f} / {fit[2]:.3f} | "
+                        f"{result['straightness']:.3f} ({result['straightness_relative']:.3f}) | "
+                        f"{result['flow_noise_sensitivity']:.3f} / {result['one_step_noise_sensitivity']:.3f} | {result['action_mse']:.4f} |")
+    assert len(table) == 4 and table[3].startswith("| r | fql | 0.0 | 1 |")

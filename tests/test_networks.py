@@ -27,23 +27,67 @@ def test_paper_defaults():
     assert not torch.equal(critics[0].module.network[0].weight, critics[1].module.network[0].weight)
 
 
+def _forward_by_hand(network, x, approximate="none"):
+    """``network`` (Linear, GELU and LayerNorm layers) applied layer by layer with torch.nn.functional."""
+    import torch.nn.functional as F
+
+    for layer in network:
+        if isinstance(layer, nn.Linear):
+            x = x @ layer.weight.T + layer.bias
+        elif isinstance(layer, nn.GELU):
+            x = F.gelu(x, approximate=approximate)
+        else:
+            x = F.layer_norm(x, layer.normalized_shape, layer.weight, layer.bias, eps=1e-6)
+    return x
+
+
 def test_modules_run_on_tensordicts():
+    # Each module reads and writes the keys the loss uses, and computes, from the seeded noise,
+    # what FQL does: the flow 10 Euler steps of u(s, x, k / 10) from x0 ~ N(0, I), clipped to
+    # [-1, 1]; the actor clip(mu(s, z)); each critic Q(s, a) on the concatenation (s, a).
+    torch.manual_seed(0)
     flow, actor, critics = make_pql_networks(4, 2, hidden_sizes=[8])
-    td = TensorDict(observation=torch.randn(3, 4), batch_size=[3])
-    assert flow(td.clone())["action"].shape == (3, 2)
-    action = actor(td.clone())["action"]
-    assert action.shape == (3, 2) and action.abs().max() <= 1
-    td["action"] = action
-    assert critics[1](td)["state_action_value"].shape == (3, 1)
+    td = TensorDict(observation=5 * torch.randn(3, 4), batch_size=[3])  # large enough that some actions clip
+    obs = td["observation"]
+    with torch.no_grad():
+        torch.manual_seed(1)
+        flow_action = flow(td.clone())["action"]
+        torch.manual_seed(1)
+        x = torch.randn(3, 2)
+        for k in range(10):
+            x = x + _forward_by_hand(flow.module.velocity_network, torch.cat([obs, x, torch.full((3, 1), k / 10)], -1)) / 10
+        torch.testing.assert_close(flow_action, x.clamp(-1, 1))
+        torch.manual_seed(2)
+        action = actor(td.clone())["action"]
+        torch.manual_seed(2)
+        unclipped = _forward_by_hand(actor.module.network, torch.cat([obs, torch.randn(3, 2)], -1))
+        torch.testing.assert_close(action, unclipped.clamp(-1, 1))
+        assert (unclipped.abs() > 1).any() and action.abs().max() <= 1  # the clip was needed
+        td["action"] = action
+        for critic in critics:
+            value = critic(td.clone())["state_action_value"]
+            torch.testing.assert_close(value, _forward_by_hand(critic.module.network, torch.cat([obs, action], -1)))
+            assert value.shape == (3, 1)
 
 
 def test_activation_choice():
+    # "gelu_tanh" puts the tanh GELU in every network and changes nothing else: a seed gives the
+    # same weights as with "gelu", and each network computes the tanh form, not the exact one.
+    torch.manual_seed(0)
     flow, actor, critics = make_pql_networks(4, 2, hidden_sizes=[8], activation="gelu_tanh")
-    for net in (flow.module.velocity_network, actor.module.network, critics[0].module.network):
+    torch.manual_seed(0)
+    exact = make_pql_networks(4, 2, hidden_sizes=[8])
+    nets = (flow.module.velocity_network, actor.module.network, critics[0].module.network)
+    exact_nets = (exact[0].module.velocity_network, exact[1].module.network, exact[2][0].module.network)
+    x = 3 * torch.randn(64, 7)
+    for net, reference, width in zip(nets, exact_nets, (7, 6, 6)):
         assert [m.approximate for m in net if isinstance(m, nn.GELU)] == ["tanh"]  # FQL's flax function
-    x = torch.linspace(-6, 6, 10_001)
-    gap = (nn.GELU()(x) - nn.GELU(approximate="tanh")(x)).abs().max()
-    assert 1e-4 < gap < 5e-4  # the documented difference between the two
+        for a, b in zip(net.state_dict().values(), reference.state_dict().values(), strict=True):
+            assert torch.equal(a, b)
+        with torch.no_grad():
+            out = net(x[:, :width])
+            torch.testing.assert_close(out, _forward_by_hand(net, x[:, :width], approximate="tanh"))
+            assert not torch.allclose(out, _forward_by_hand(net, x[:, :width]), rtol=0, atol=1e-7)
     with pytest.raises(ValueError, match="activation.*relu"):
         make_pql_networks(4, 2, activation="relu")
 

@@ -45,11 +45,48 @@ def test_unknown_cluster_is_named(tmp_path):
         submit([Run("ogbench:a", "pql", 0)], Sweep(tmp_path), cluster="ray")
 
 
-def test_requeue_resubmits_the_same_runs(tmp_path):
-    """What submitit calls on a SLURM preemption or time-out: the same job, same arguments."""
-    runs, sweep = [Run("ogbench:a", "pql", 0)], Sweep(tmp_path)
+def test_requeue_resubmits_the_same_runs(tmp_path, monkeypatch, capsys):
+    """What submitit does on a SLURM preemption or time-out: the job's checkpoint() gives the same
+    job with the same arguments, pickled for the requeued job, which runs it. Run there: the run
+    that had finished is read, not retrained; the one cut off after its step-2 checkpoint resumes
+    there and trains to the end. (Tiny runs on a synthetic dataset: the loader is stubbed.)"""
+    from submitit.helpers import DelayedSubmission
+
+    import torchrl_pql.trainer as trainer
+    from helpers import synthetic_dataset
+    from torchrl_pql.config import PQLConfig, apply
+
+    data = synthetic_dataset()
+    monkeypatch.setattr(trainer, "configure_and_load", lambda dataset, overrides, data_dir=None: (
+        apply(PQLConfig(), {"data.dataset": "synthetic"}, list(overrides)), data))
+    real_train, trained = trainer.train, []
+
+    def train(cfg, dataset, **kwargs):
+        trained.append((cfg.trainer.run_dir, cfg.trainer.steps, kwargs.get("resume")))
+        return real_train(cfg, dataset, **kwargs)
+
+    monkeypatch.setattr(trainer, "train", train)
+    base = (*TINY, "eval.episodes=0", "trainer.checkpoint_interval=2", "logger.interval=1")
+    runs, sweep = [Run("ogbench:a", "pql", 0), Run("ogbench:a", "fql", 0)], Sweep(tmp_path, base=(*base, "trainer.steps=4"))
+    train_run(runs[0], sweep)  # finished before the preemption
+    finished = sweep.result_file(runs[0]).read_text()
+    cut = Sweep(tmp_path, base=(*base, "trainer.steps=2"))  # the second run, stopped after its step-2 checkpoint:
+    train_run(runs[1], cut)
+    cut.result_file(runs[1]).unlink()  # a killed run has its checkpoints and config.json, no metrics or result
+    (sweep.run_dir(runs[1]) / "metrics.json").unlink()
+    trained.clear()
+    capsys.readouterr()
+
     delayed = SweepJob().checkpoint(runs, sweep)
-    assert isinstance(delayed.function, SweepJob) and delayed.args == (runs, sweep)
+    assert isinstance(delayed.function, SweepJob) and delayed.args == (runs, sweep) and delayed.kwargs == {}
+    delayed.dump(tmp_path / "requeued.pkl")
+    requeued = DelayedSubmission.load(tmp_path / "requeued.pkl")
+    assert requeued.result() == [str(sweep.result_file(run)) for run in runs]
+    assert trained == [(str(sweep.run_dir(runs[1])), 4, True)]  # the finished run was not trained again
+    assert f"resumed {sweep.run_dir(runs[1])} at step 2" in capsys.readouterr().out
+    metrics = json.loads((sweep.run_dir(runs[1]) / "metrics.json").read_text())
+    assert [r["step"] for r in metrics["train"]] == [1, 2, 3, 4]
+    assert sweep.result(runs[1])["variant"] == "fql" and sweep.result_file(runs[0]).read_text() == finished
 
 
 @pytest.mark.slow

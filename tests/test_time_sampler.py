@@ -69,11 +69,31 @@ def test_seeded_and_dtype():  # (a device is passed through as torch's samplers 
     assert not torch.equal(sampler.sample((5, 1), dtype=torch.float64)[0], a[0])  # the seed decides
 
 
+@pytest.mark.parametrize("alpha", [3.0, 1.0])  # the Beta draw and the uniform one
+def test_samples_and_weights_go_to_the_device_asked_for(alpha):
+    # With torch's default device set to "meta", only a sampler that passes its device on to every
+    # tensor it makes returns CPU tensors (one that forgets it returns meta tensors, or fails).
+    sampler = BetaTimeSampler(alpha, weighting="none" if alpha == 1.0 else "paper")
+    torch.manual_seed(0)
+    with torch.device("meta"):
+        time, weight = sampler.sample((5, 1), device=torch.device("cpu"))
+        td = sampler(TensorDict(batch_size=[5], device="cpu"))
+    assert time.device == weight.device == td["fql", "time"].device == td["fql", "time_weight"].device == torch.device("cpu")
+    torch.manual_seed(0)
+    expected = sampler.sample((5, 1))  # the same draws on the default (CPU) device
+    assert torch.equal(time, expected[0]) and torch.equal(weight, expected[1])
+
+
 def test_tensordict_interface():
     sampler = BetaTimeSampler(3.0, time_key="t", weight_key=("w", "x"))
+    torch.manual_seed(5)
     td = sampler(TensorDict(batch_size=[4, 2]))
     assert td["t"].shape == (4, 2, 1) and td["w", "x"].shape == (4, 2, 1)
-    torch.testing.assert_close(td["w", "x"], sampler.weight(td["t"]))
+    t = td["t"].double()
+    torch.testing.assert_close(td["w", "x"].double(), 30 * t**3 * (1 - t), rtol=1e-5, atol=1e-6)  # eq. 11 for Beta(3, 3)
+    torch.manual_seed(5)
+    time, weight = sampler.sample((4, 2, 1))  # forward is sample() on the batch shape: the same draws
+    assert torch.equal(td["t"], time) and torch.equal(td["w", "x"], weight)
     assert sampler.out_keys == ["t", ("w", "x")]
 
 
@@ -93,10 +113,15 @@ def test_invalid_parameters(kwargs, match):
 
 
 def test_the_tensordict_module_writes_the_losses_time_key(networks):
-    from tensordict import TensorDict
-
+    # It writes at PQLLoss's time_key (where the loss's velocity field reads t) the very draws of
+    # the loss's own sampler under the same seed, with their paper weights at ("fql", "time_weight").
     from torchrl_pql import PQLLoss
 
     loss = PQLLoss(*networks)
+    assert BetaTimeSampler().out_keys == [loss.time_key, ("fql", "time_weight")]
+    torch.manual_seed(2)
     out = BetaTimeSampler()(TensorDict({"action": torch.zeros(4, 3)}, [4]))
-    assert loss.time_key in out.keys(True) and ("fql", "time_weight") in out.keys(True)
+    torch.manual_seed(2)
+    time, weight = loss.time_sampler.sample((4, 1))
+    assert torch.equal(out[loss.time_key], time) and torch.equal(out["fql", "time_weight"], weight)
+    assert ((time > 0) & (time < 1)).all() and time.shape == (4, 1)

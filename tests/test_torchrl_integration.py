@@ -45,26 +45,64 @@ def test_plain_torchrl_loop():
     assert not (loss.target_qvalue_network_params == targets).all()  # targets track the critics
 
 
-def test_fql_trainer_runs_pql_unchanged():
+TERMS = ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue")  # PQL's objective: the sum of all four
+
+
+def train_by_hand(loss, buffer, steps, terms=TERMS, tau=0.005, lr=1e-3):
+    """The loop FQLTrainer stands for, written out: per step one batch, the sum of ``terms``,
+    backward, an Adam step, one soft update of the targets. Returns the last step's outputs."""
+    optim = torch.optim.Adam(loss.parameters(), lr)
+    updater = SoftUpdate(loss, tau=tau)
+    for _ in range(steps):
+        out = loss(buffer.sample())
+        optim.zero_grad()
+        sum(out[k] for k in terms).backward()
+        optim.step()
+        updater.step()
+    return out
+
+
+def assert_same_run(trainer, loss, last, other):
+    """FQLTrainer's run (its loss and last metrics) is the hand loop's (``other`` and ``last``), exactly."""
+    theirs = other.state_dict()
+    for key, value in loss.state_dict().items():
+        assert torch.equal(value, theirs[key]), key
+    for key in (*TERMS, "jacobian_norm_sq", "time_weight"):
+        assert torch.equal(trainer.metrics[key], last[key]), key
+
+
+def pql_loss():
     torch.manual_seed(0)
     loss = PQLLoss(*make_pql_networks(OBS, ACT, hidden_sizes=[32, 32]))
     loss.make_value_estimator(gamma=0.99)
-    flow_before = loss.flow_policy_params.clone()
+    return loss
+
+
+def test_fql_trainer_runs_pql_unchanged():
+    # FQLTrainer takes PQLLoss as it is: the same weights, bit for bit, as the hand-written loop
+    # over the same batches (loss_pde included in the sum; without it the weights differ).
+    loss, buffer = pql_loss(), make_buffer()
     trainer = FQLTrainer(
         loss_module=loss,
         optimizer=torch.optim.Adam(loss.parameters(), 1e-3),
-        replay_buffer=make_buffer(),
+        replay_buffer=buffer,
         target_net_updater=SoftUpdate(loss, tau=0.005),
         offline_steps=5,
         batch_size=32,
         clip_grad_norm=False,  # the README's quick start
         auto_log_optim_steps=False,
     )
+    torch.manual_seed(11)
     trainer.train()
     assert trainer.completed_steps == 5
-    assert "loss_pde" in trainer.metrics.keys()
-    assert all(torch.isfinite(v).all() for v in trainer.metrics.values())
-    assert not (flow_before == loss.flow_policy_params).all()
+    hand = pql_loss()
+    torch.manual_seed(11)
+    assert_same_run(trainer, loss, train_by_hand(hand, buffer, 5), hand)
+    without_pde = pql_loss()
+    torch.manual_seed(11)
+    train_by_hand(without_pde, buffer, 5, terms=("loss_flow", "loss_actor", "loss_qvalue"))
+    flow_key = "flow_policy_params.module.velocity_network.0.weight"
+    assert not torch.equal(without_pde.state_dict()[flow_key], loss.state_dict()[flow_key])
 
 
 def test_hydra_config_is_registered():
@@ -113,19 +151,29 @@ def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
     obs, act = batch["observation"].shape[-1], batch["action"].shape[-1]
     assert batch["action"].abs().max() < 1 and batch["next", "reward"].shape == (32, 1)
 
-    torch.manual_seed(0)
-    flow = FlowMatchingPolicy(MLP(in_features=obs + act + 1, out_features=act, num_cells=[32, 32]), act, 10,
+    def networks():
+        torch.manual_seed(0)
+        flow = FlowMatchingPolicy(MLP(in_features=obs + act + 1, out_features=act, num_cells=[32, 32]), act, 10,
+                                  in_keys=["observation"], out_keys=["action"])
+        actor = OneStepPolicy(MLP(in_features=obs + act, out_features=act, num_cells=[32, 32]), act,
                               in_keys=["observation"], out_keys=["action"])
-    actor = OneStepPolicy(MLP(in_features=obs + act, out_features=act, num_cells=[32, 32]), act,
-                          in_keys=["observation"], out_keys=["action"])
-    critics = [TensorDictModule(MLP(in_features=obs + act, out_features=1, num_cells=[32, 32]),
-                                in_keys=["observation", "action"], out_keys=["state_action_value"])
-               for _ in range(2)]
-    loss = torchrl_pql.PQLLoss(flow, actor, critics)
-    loss.make_value_estimator(gamma=0.99)
+        critics = [TensorDictModule(MLP(in_features=obs + act, out_features=1, num_cells=[32, 32]),
+                                    in_keys=["observation", "action"], out_keys=["state_action_value"])
+                   for _ in range(2)]
+        loss = torchrl_pql.PQLLoss(flow, actor, critics)
+        loss.make_value_estimator(gamma=0.99)
+        return loss
+
+    loss = networks()
     trainer = FQLTrainer(
         loss_module=loss, optimizer=torch.optim.Adam(loss.parameters(), 3e-4), replay_buffer=buffer,
         target_net_updater=SoftUpdate(loss, tau=0.005), offline_steps=5, batch_size=32,
     )
+    torch.manual_seed(1)
     trainer.train()
-    assert trainer.completed_steps == 5 and torch.isfinite(trainer.metrics["loss_pde"])
+    assert trainer.completed_steps == 5
+    # what it trained is the hand-written loop's on the same registry buffer's batches (its
+    # clip_grad_norm=True clips nothing without a clip_norm)
+    hand = networks()
+    torch.manual_seed(1)
+    assert_same_run(trainer, loss, train_by_hand(hand, buffer, 5, lr=3e-4), hand)

@@ -180,19 +180,69 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
     assert payload is not None and payload["step"] > 0
 
 
+def _wandb_history(path) -> list[dict]:
+    """The history rows of an offline ``.wandb`` file: a LevelDB-style log (a 7-byte file header,
+    32 KiB blocks of records with a 7-byte header: checksum, length, type; full/first/middle/last)
+    of wandb's protobuf ``Record`` messages."""
+    import json
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    data, block, position, payload, rows = path.read_bytes(), 32768, 7, b"", []
+    assert data[:4] == b":W&B"
+    while position + 7 <= len(data):
+        if block - position % block < 7:  # a block's tail too short for a header is padding
+            position += block - position % block
+            continue
+        _, length, kind = struct.unpack("<IHB", data[position:position + 7])
+        payload += data[position + 7:position + 7 + length]
+        position += 7 + length
+        if kind in (1, 4):  # a full record, or the last piece of one
+            record = wandb_internal_pb2.Record()
+            record.ParseFromString(payload)
+            payload = b""
+            if record.WhichOneof("record_type") == "history":
+                rows.append({"/".join(item.nested_key) or item.key: json.loads(item.value_json) for item in record.history.item})
+    return rows
+
+
+def logged_scalars(run_dir, kind) -> dict:
+    """``{(key, step): value}`` of what the run's logger wrote, read back from its files."""
+    if kind == "csv":
+        scalars = {}
+        for path in (run_dir / "logs" / "scalars" / "train").glob("*.csv"):
+            for line in path.read_text().splitlines():
+                step, value = line.split(",")
+                scalars[f"train/{path.stem}", int(step)] = float(value)
+        return scalars
+    if kind == "tensorboard":
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        [events] = run_dir.rglob("events.out.tfevents*")
+        reader = EventAccumulator(str(events))
+        reader.Reload()
+        return {(tag, e.step): e.value for tag in reader.Tags()["scalars"] for e in reader.Scalars(tag)}
+    [history] = run_dir.rglob("*.wandb")  # torchrl's wandb logger logs each scalar with its "train/step"
+    return {(key, int(row["train/step"])): value for row in _wandb_history(history)
+            for key, value in row.items() if key.startswith("train/") and key != "train/step"}
+
+
 @pytest.mark.parametrize("kind", ["csv", "wandb", "tensorboard"])
 def test_loggers_write_offline(tmp_path, kind, monkeypatch):
+    # Each backend's files hold every value of every log row (steps 2 and 4), read back from them
+    # (tensorboard stores float32).
     monkeypatch.setenv("WANDB_SILENT", "true")
     monkeypatch.delenv("WANDB_MODE", raising=False)
-    train(config(tmp_path, steps=4, log_interval=2, logger=kind), synthetic_dataset())
-    files = [p for p in tmp_path.rglob("*") if p.is_file()]
-    if kind == "csv":
-        assert (tmp_path / "logs" / "scalars" / "train" / "loss_pde.csv").read_text().count("\n") == 2
-    elif kind == "wandb":
-        assert any(p.suffix == ".wandb" for p in files)
+    metrics = train(config(tmp_path, steps=4, log_interval=2, logger=kind), synthetic_dataset())
+    expected = {(f"train/{key}", row["step"]): value for row in metrics["train"] for key, value in row.items() if key != "step"}
+    assert [row["step"] for row in metrics["train"]] == [2, 4] and ("train/loss_pde", 4) in expected
+    logged = logged_scalars(tmp_path, kind)
+    assert logged.keys() == expected.keys()
+    for key, value in expected.items():
+        assert logged[key] == pytest.approx(value, rel=1e-6 if kind == "tensorboard" else 1e-12), key
+    if kind == "wandb":
         assert "WANDB_MODE" not in os.environ  # offline by default; the process environment is restored
-    else:
-        assert any(p.name.startswith("events.out.tfevents") for p in files)
 
 
 def break_the_third_gradient_norm(monkeypatch) -> dict:
@@ -236,12 +286,23 @@ def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
 @pytest.mark.slow
 @pytest.mark.parametrize("mode,scope", [("default", "loss"), ("reduce-overhead", "update")])  # CUDA graphs are skipped on CPU
 def test_compiled_training_runs(tmp_path, mode, scope):
+    # Compiled as eager: with eager's random draws (fallback_random) and the exact shared-time
+    # penalty, which draws nothing beyond the flow term's noise and time, the first update's flow
+    # terms are eager's. (The actor's and critic's noise is drawn in another order in compiled
+    # code, so their terms, and every later step, differ from eager's draw for draw.)
+    import torch._inductor.config as inductor_config
+
+    penalty = {"loss.jacobian_regularizer.estimator": "exact", "loss.jacobian_regularizer.time": "shared"}
+    eager = train(config(tmp_path / "eager", steps=3, **penalty), synthetic_dataset())["train"]
     messages = []
-    metrics = train(config(tmp_path, steps=3, compile=True, compile_mode=mode, compile_scope=scope), synthetic_dataset(),
-                    log=messages.append)
+    with inductor_config.patch(fallback_random=True):
+        metrics = train(config(tmp_path / "compiled", steps=3, compile=True, compile_mode=mode, compile_scope=scope, **penalty),
+                        synthetic_dataset(), log=messages.append)
     assert not any("torch.compile failed" in m for m in messages), messages  # compiled, not the eager fallback
     assert [r["step"] for r in metrics["train"]] == [1, 2, 3]
-    assert all(math.isfinite(r["loss_pde"]) for r in metrics["train"])
+    assert all(math.isfinite(v) for r in metrics["train"] for v in r.values())
+    for key in ("loss_flow", "loss_pde", "jacobian_norm_sq", "time_weight"):
+        assert metrics["train"][0][key] == pytest.approx(eager[0][key], rel=1e-5), key
 
 
 @pytest.mark.slow
