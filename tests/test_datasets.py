@@ -756,3 +756,27 @@ def test_bad_data_through_the_cli_is_one_line_with_status_2(ogbench_file, tmp_pa
     errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("torchrl-pql:")]
     assert len(errors) == 2 and all(f"{bad}: key 'observations' has 1 non-finite values (NaN or inf) in rows [7]" in e for e in errors), errors
     assert not (tmp_path / "run").exists()  # nothing written
+
+
+def test_info_prints_the_summary_of_an_npz_a_minari_and_a_d4rl_dataset(ogbench_file, minari_families, d4rl_file, tmp_path,
+                                                                        monkeypatch, capsys):
+    """``torchrl-pql info`` on each kind of spec that loads: the numbers of the data it read."""
+    from torchrl_pql.cli import main
+
+    assert main(["info", str(ogbench_file)]) == 0
+    out = capsys.readouterr().out
+    assert "transitions  2,000\nepisodes     2\nobservation  28\naction       5 (" in out  # 2 play episodes of 1000 steps
+    assert out.splitlines()[0] == "dataset      ogbench:cube-single-play-singletask-task2-v0" and "validation   " in out
+    datasets, root = minari_families
+    family = next(iter(FAMILIES))
+    dataset_id, _, obs_dim, _ = FAMILIES[family]
+    assert main(["info", f"minari:{dataset_id}", "--data-dir", str(tmp_path / "cache")]) == 0
+    out = capsys.readouterr().out
+    steps = sum(len(e.actions) for e in datasets[family].iterate_episodes())
+    assert f"dataset      minari:{dataset_id}\n" in out and f"transitions  {steps:,}\nepisodes     3\nobservation  {obs_dim}\n" in out
+    serve_d4rl(monkeypatch, d4rl_file[0])
+    assert main(["info", "d4rl:hopper-medium-replay-v2", "--data-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rows = len(d4rl_file[1]["rewards"]) - 1 - 2  # qlearning_dataset's: the last row and the two timeouts go
+    assert "dataset      d4rl:hopper-medium-replay-v2\n" in out and f"transitions  {rows:,}\n" in out
+    assert f"terminated   {int(d4rl_file[1]['terminals'].sum()):,} transitions" in out
