@@ -135,8 +135,13 @@ def test_headless_mujoco_gl_makes_mujocos_renderer_draw_without_a_display(monkey
 
     model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><light pos='0 0 3'/><geom size='0.2'/></worldbody></mujoco>")
     monkeypatch.setattr(gl_context, "GLContext", gl_context.GLContext)  # what MuJoCo picked at import comes back
-    if not os.environ.get("MUJOCO_GL"):  # MuJoCo alone picks GLFW, which needs a display (without one, a Renderer aborts)
-        assert gl_context.GLContext.__module__ == "mujoco.glfw"
+    if not os.environ.get("MUJOCO_GL"):  # MuJoCo alone, in a fresh process: GLFW, which needs a display (a Renderer aborts)
+        import subprocess
+        import sys
+
+        picked = subprocess.run([sys.executable, "-c", "from mujoco.rendering.classic import gl_context; "
+                                 "print(gl_context.GLContext.__module__)"], capture_output=True, text=True, timeout=120)
+        assert picked.stdout.strip() == "mujoco.glfw", picked.stderr[-500:]
     try:
         headless_mujoco_gl()
     except RenderError as err:
