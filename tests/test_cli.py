@@ -460,6 +460,11 @@ def test_eval_video_without_a_gl_backend_is_one_line_naming_what_was_tried(tiny_
     assert err.startswith("torchrl-pql: error: cannot render: no MuJoCo OpenGL backend works here (MUJOCO_GL tried: nonesuch (")
     assert "install EGL (libegl1) or OSMesa (libosmesa6)" in err
     assert not (tmp_path / "v").exists()
+    # a bad video setting fails before the run is loaded or evaluated
+    assert main(["eval", str(tiny_run), "--no-progress", "--video", str(tmp_path / "v"), "--video-size", "8"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.strip().splitlines()[-1] == "torchrl-pql: error: video: episodes must be >= 1 and size >= 16 pixels, got 4 and 8"
+    assert "eval:" not in captured.err and not (tmp_path / "v").exists()
 
 
 def test_videos_during_training_change_nothing_the_run_learns(data_dir, tmp_path, capsys):

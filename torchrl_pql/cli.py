@@ -207,9 +207,8 @@ def cmd_eval(args) -> int:
 
     run_dir = pathlib.Path(args.run_dir)
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
-    if args.episodes < 0 or (args.episodes == 0 and args.video is None) or args.video_episodes < 1:
-        raise ValueError(f"eval: --episodes must be >= 1 (or 0 with --video) and --video-episodes >= 1, "
-                         f"got {args.episodes} and {args.video_episodes}")
+    if args.episodes < 0 or (args.episodes == 0 and args.video is None):
+        raise ValueError(f"eval: --episodes must be >= 1 (or 0 with --video), got {args.episodes}")
     video_dir = None if args.video is None else pathlib.Path(args.video or run_dir / "videos")
     result = evaluate_run(run_dir, episodes=args.episodes, seed=args.seed, best=args.best, data_dir=data_dir,
                           progress=not args.no_progress, video_dir=video_dir, video_episodes=args.video_episodes,

@@ -114,6 +114,14 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, wrappe
     return env, max_steps or 1000
 
 
+def start_as_the_evaluator(env, policy: EvalPolicy) -> None:
+    """Leaves a freshly seeded ``env`` and ``policy`` where torchrl 0.15's Evaluator starts its
+    first episode (it resets its env once more and draws the policy's noise once before it), so
+    that ``env.rollout(max_steps, policy)`` plays that episode."""
+    env.reset()
+    torch.randn(policy.module.action_dim, generator=policy.generator)
+
+
 def _success(trajectories: TensorDictBase) -> dict[str, float]:
     """OGBench success (%): the success flag at each episode's last step."""
     if ("next", "success") not in trajectories.keys(True):

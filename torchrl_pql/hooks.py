@@ -249,8 +249,11 @@ class VideoHook(TrainerHookBase):
         encoder = {"WandbLogger": "moviepy", "TensorboardLogger": "moviepy.editor"}.get(type(logger).__name__)
         if encoder is None:
             return
-        if importlib.util.find_spec(encoder.partition(".")[0]) is None or (
-                encoder == "moviepy.editor" and importlib.util.find_spec(encoder) is None):
+        try:
+            missing = importlib.util.find_spec(encoder) is None
+        except ModuleNotFoundError:  # moviepy.editor's parent is missing
+            missing = True
+        if missing:
             if not self.said:
                 self.log(f"video: the {type(logger).__name__} needs {encoder} for videos; they are in {self.directory}")
                 self.said = True

@@ -282,7 +282,7 @@ class _VelocityField:
     path :class:`JacobianRegularizer` takes when the velocity operator is a bare
     :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU/LayerNorm MLP (what
     :func:`make_pql_networks` builds); it returns ``None`` otherwise (observation
-    encoders, LayerNorm, custom networks), and :func:`torch.func.jvp` is used.
+    encoders, custom networks), and :func:`torch.func.jvp` is used.
     """
 
     def __init__(self, loss: PQLLoss, flow_td: TensorDictBase, shape: torch.Size) -> None:

@@ -35,7 +35,7 @@ from torchrl_pql.checkpoints import (
 )
 from torchrl_pql.config import PQLConfig, to_dict, validate
 from torchrl_pql.data import OfflineDataset
-from torchrl_pql.evaluate import make_evaluator, make_torchrl_env
+from torchrl_pql.evaluate import make_evaluator, make_torchrl_env, start_as_the_evaluator
 from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper, VideoHook
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
@@ -445,10 +445,7 @@ def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, re
     if not return_env:
         return policy
     env = make_torchrl_env(dataset, seed=seed)[0]
-    # torchrl 0.15's Evaluator resets its env once more and draws the policy's noise once before its
-    # first episode: done here too, so that a rollout plays that episode
-    env.reset()
-    torch.randn(policy.module.action_dim, generator=policy.generator)
+    start_as_the_evaluator(env, policy)
     return policy, env
 
 
@@ -460,6 +457,10 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     (:func:`torchrl_pql.video.record`), listed under ``"videos"``."""
     from torchrl_pql.evaluate import evaluate
 
+    if video_dir is not None:
+        from torchrl_pql.video import check_video
+
+        check_video(video_episodes, video_size)  # before the run is loaded and evaluated
     _, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
     result = {"checkpoint": path.name, "step": Checkpoint.manifest(path)["metadata"]["step"]}
     if episodes:

@@ -20,7 +20,7 @@ from torchrl.record import PixelRenderTransform
 
 from torchrl_pql._compat import headless_mujoco_gl
 from torchrl_pql.data import OfflineDataset
-from torchrl_pql.evaluate import EvalPolicy, make_torchrl_env
+from torchrl_pql.evaluate import EvalPolicy, make_torchrl_env, start_as_the_evaluator
 
 SIZE = 160  # pixels a side: small files, and a CPU draws a frame in tens of milliseconds
 FPS = 20  # OGBench's control rate (0.05 s a step)
@@ -38,18 +38,24 @@ class QuickShadows(gymnasium.Wrapper):
         return out
 
 
+def check_video(episodes: int, size: int) -> None:
+    if episodes < 1 or size < 16:
+        raise ValueError(f"video: episodes must be >= 1 and size >= 16 pixels, got {episodes} and {size}")
+
+
 def render_episodes(actor_network, dataset: OfflineDataset, *, episodes: int = 4, seed: int = 0,
                     size: int = SIZE) -> list[dict]:
     """``episodes`` episodes of the one-step policy (fresh noise per step from a generator seeded
-    ``seed``, as :func:`~torchrl_pql.evaluate.evaluate` runs it), each as ``{"frames": uint8
-    [steps + 1, size, size, 3], "return": float, "success": bool | None}``."""
-    if episodes < 1 or size < 16:
-        raise ValueError(f"video: episodes must be >= 1 and size >= 16 pixels, got {episodes} and {size}")
+    ``seed``, as :func:`~torchrl_pql.evaluate.evaluate` runs it; the first is the first episode
+    ``evaluate`` plays with that seed), each as ``{"frames": uint8 [steps + 1, size, size, 3],
+    "return": float, "success": bool | None}``."""
+    check_video(episodes, size)
     headless_mujoco_gl()
     env, max_steps = make_torchrl_env(dataset, seed=seed, wrappers=[QuickShadows], render_mode="rgb_array",
                                       width=size, height=size)
     env.append_transform(PixelRenderTransform())
     policy = EvalPolicy(actor_network, seed=seed).eval()
+    start_as_the_evaluator(env, policy)
     out = []
     try:
         for _ in range(episodes):
