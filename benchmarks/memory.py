@@ -70,7 +70,7 @@ def main() -> None:
     if args.child:
         print(json.dumps(child(args.dataset, args.data_dir)))
         return
-    from torchrl_pql.study import hardware
+    from machine import hardware
 
     cmd = [sys.executable, __file__, "--child", "--dataset", args.dataset] + (["--data-dir", args.data_dir] if args.data_dir else [])
     rows = [json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])

@@ -68,7 +68,7 @@ def main() -> None:
     runs = [load(run) for run in args.runs]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(runs, indent=1))
-    from torchrl_pql.study import hardware
+    from machine import hardware
 
     args.out.with_suffix(".md").write_text(f"Hardware: {hardware()}.\n\n" + table(runs) + "\n")
     plot(runs, args.out.with_suffix(".png"))

@@ -25,7 +25,7 @@ import subprocess
 import sys
 import tempfile
 
-from torchrl_pql.study import hardware
+from machine import hardware
 
 DATASET = "ogbench:cube-single-play-singletask-task2-v0"
 

@@ -23,6 +23,7 @@ import json
 import pathlib
 import sys
 
+from machine import hardware
 from torchrl_pql import study
 from torchrl_pql.data import default_data_dir
 from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
@@ -112,7 +113,7 @@ def main():
     labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]
     result["budget"] = {"profile": args.profile, **PROFILES[args.profile], "final_episodes": FINAL_EPISODES[args.profile]}
-    result["machine"] = study.hardware(args.device)
+    result["machine"] = hardware(args.device)
     result["command"] = "python benchmarks/scores.py " + " ".join(argv)
     paths = study.write(result, out / f"scores-{args.profile}", title=f"Learning quality ({args.profile} profile)")
     print(paths[1].read_text())

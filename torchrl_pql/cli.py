@@ -24,9 +24,9 @@ import pathlib
 import sys
 
 from torchrl_pql._compat import RenderError
-from torchrl_pql.config import PQLConfig, apply, leaves
+from torchrl_pql.config import PQLConfig, leaves
 from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
-from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, generate_dataset
+from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, dataset_filename, generate_dataset
 from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES
 from torchrl_pql.rundir import slug
 from torchrl_pql.sweep import CLUSTERS
@@ -182,16 +182,17 @@ def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, 
 
 def cmd_train(args, overrides: list[str]) -> int:
     from torchrl_pql.report import plot_curves, summary_table
-    from torchrl_pql.trainer import configure_and_load, train
+    from torchrl_pql.trainer import configure, load_data, train
 
-    explicit = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
-    requested = apply(PQLConfig(), explicit, overrides)  # what the user asked for, before presets
-    data_dir = _data_dir(requested.data.data_dir)
-    spec = args.dataset or requested.data.dataset
-    if spec is None:  # the embedded default: its data, then its settings under the user's
-        spec = str(generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0))
-        explicit = {**EMBEDDED_DEFAULT, **explicit}
-    cfg, dataset = configure_and_load(spec, overrides, explicit, preset=not args.no_preset, data_dir=data_dir)
+    values = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
+    spec = args.dataset or next((o.split("=", 1)[1] for o in reversed(overrides) if o.startswith("data.dataset=")), None)
+    if spec is None:  # the embedded default: its settings under the user's, then its data
+        values = {**EMBEDDED_DEFAULT, **values}
+    cfg = configure(spec or dataset_filename(EMBEDDED_ENV, EMBEDDED_EPISODES), overrides, values, preset=not args.no_preset)
+    data_dir = _data_dir(cfg.data.data_dir)
+    if spec is None:
+        cfg.data.dataset = str(generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0))
+    dataset = load_data(cfg, data_dir)
     print(dataset.summary(), flush=True)
     cfg.trainer.run_dir = _resolve_run_dir(cfg, dataset.name, data_dir, args.resume)
     print(f"run directory {cfg.trainer.run_dir}", flush=True)
@@ -218,16 +219,11 @@ def cmd_eval(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    path = generate_dataset(
-        args.env,
-        _data_dir(args.data_dir) / "ogbench",
-        episodes=args.episodes,
-        seed=args.seed,
-        workers=args.workers,
-        progress=not args.no_progress,
-        overwrite=args.overwrite,
-    )
-    print(f"train {path}\nval   {path.with_name(path.name.replace('.npz', '-val.npz'))}")
+    from torchrl_pql.data.ogbench import validation_path
+
+    path = generate_dataset(args.env, _data_dir(args.data_dir) / "ogbench", episodes=args.episodes, seed=args.seed,
+                            workers=args.workers, progress=not args.no_progress, overwrite=args.overwrite)
+    print(f"train {path}\nval   {validation_path(path)}")
     return 0
 
 

@@ -105,55 +105,39 @@ class JacobianRegularizer(nn.Module):
         time_power: float = 0.0,
     ) -> None:
         super().__init__()
-        if not (isinstance(weight, (int, float)) and math.isfinite(weight) and weight >= 0):
-            raise ValueError(f"JacobianRegularizer: weight must be a finite number >= 0, got {weight!r}")
-        if isinstance(num_probes, bool) or not isinstance(num_probes, int) or num_probes < 1:
-            raise ValueError(f"JacobianRegularizer: num_probes must be an integer >= 1, got {num_probes!r}")
-        for name, value, allowed in (
-            ("estimator", estimator, ESTIMATORS),
-            ("probe", probe, PROBES),
-            ("penalty", penalty, PENALTIES),
-            ("time", time, TIME_MODES),
-            ("target", target, TARGETS),
-        ):
-            if value not in allowed:
-                raise ValueError(f"JacobianRegularizer: {name} must be one of {allowed}, got {value!r}")
+
+        def number(value, integer: bool = False) -> bool:  # bools are ints to Python, not here
+            kinds = int if integer else (int, float)
+            return isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
+
+        checks = (
+            ("weight", weight, number(weight) and weight >= 0, "a finite number >= 0"),
+            ("num_probes", num_probes, number(num_probes, True) and num_probes >= 1, "an integer >= 1"),
+            ("batch_fraction", batch_fraction, number(batch_fraction) and 0 < batch_fraction <= 1, "in (0, 1]"),
+            ("per_coordinate", per_coordinate, isinstance(per_coordinate, bool), "True or False"),
+            ("warmup_steps", warmup_steps, number(warmup_steps, True) and warmup_steps >= 0, "an integer >= 0"),
+            ("time_power", time_power, number(time_power) and time_power >= 0, "a finite number >= 0"),
+            *((name, value, value in allowed, f"one of {allowed}") for name, value, allowed in (
+                ("estimator", estimator, ESTIMATORS), ("probe", probe, PROBES), ("penalty", penalty, PENALTIES),
+                ("time", time, TIME_MODES), ("target", target, TARGETS))),
+        )
+        for name, value, ok, expected in checks:
+            if not ok:
+                raise ValueError(f"JacobianRegularizer: {name} must be {expected}, got {value!r}")
         if penalty == "divergence" and estimator == "hutchinson" and num_probes < 2:
-            raise ValueError(
-                "JacobianRegularizer: the unbiased Hutchinson estimate of the squared "
-                f"divergence needs num_probes >= 2, got {num_probes}"
-            )
-        if isinstance(batch_fraction, bool) or not isinstance(batch_fraction, (int, float)) or not 0 < batch_fraction <= 1:
-            raise ValueError(f"JacobianRegularizer: batch_fraction must be in (0, 1], got {batch_fraction!r}")
+            raise ValueError("JacobianRegularizer: the unbiased Hutchinson estimate of the squared "
+                             f"divergence needs num_probes >= 2, got {num_probes}")
         if batch_fraction < 1 and time == "shared":
-            raise ValueError(
-                "JacobianRegularizer: batch_fraction < 1 needs time='uniform' (time='shared' fuses the "
-                "penalty with the flow loss's pass over the whole batch)"
-            )
-        if not isinstance(per_coordinate, bool):
-            raise ValueError(f"JacobianRegularizer: per_coordinate must be True or False, got {per_coordinate!r}")
-        if isinstance(warmup_steps, bool) or not isinstance(warmup_steps, int) or warmup_steps < 0:
-            raise ValueError(f"JacobianRegularizer: warmup_steps must be an integer >= 0, got {warmup_steps!r}")
+            raise ValueError("JacobianRegularizer: batch_fraction < 1 needs time='uniform' (time='shared' fuses the "
+                             "penalty with the flow loss's pass over the whole batch)")
         if target == "endpoint" and penalty != "frobenius":
             raise ValueError(f"JacobianRegularizer: target='endpoint' needs penalty='frobenius', got {penalty!r}")
-        if isinstance(time_power, bool) or not isinstance(time_power, (int, float)) or not (
-            math.isfinite(time_power) and time_power >= 0
-        ):
-            raise ValueError(f"JacobianRegularizer: time_power must be a finite number >= 0, got {time_power!r}")
-        self.target = target
-        self.time_power = float(time_power)
-        self.warmup_steps = warmup_steps
+        self.weight, self.num_probes, self.batch_fraction = float(weight), num_probes, float(batch_fraction)
+        self.estimator, self.probe, self.penalty, self.time, self.target = estimator, probe, penalty, time, target
+        self.per_coordinate, self.warmup_steps, self.time_power = per_coordinate, warmup_steps, float(time_power)
         # lambda's share during the warm-up: a tensor, so changing it recompiles nothing; not
         # saved, since it follows from the step (set_progress), so old checkpoints still load
         self.register_buffer("schedule", torch.ones(()), persistent=False)
-        self.per_coordinate = per_coordinate
-        self.batch_fraction = float(batch_fraction)
-        self.weight = float(weight)
-        self.num_probes = num_probes
-        self.estimator = estimator
-        self.probe = probe
-        self.penalty = penalty
-        self.time = time
 
     def _probes(self, x: torch.Tensor) -> torch.Tensor:
         shape = (self.num_probes, *x.shape)

@@ -20,13 +20,13 @@ import statistics
 import numpy as np
 
 from torchrl_pql.report import pyplot, save_figure
-from torchrl_pql.sweep import Run, Sweep
+from torchrl_pql.sweep import Run, Sweep, parse_variant
 
 NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
 
 def method_name(spec: str) -> str:
-    variant, *overrides = spec.split("+")
+    variant, overrides = parse_variant(spec)
     return " ".join([NAMES.get(variant, variant), *overrides])
 
 
@@ -80,7 +80,7 @@ def collect_dir(results_dir) -> dict:
             raise ValueError(f"{path} holds the result of {run.group}/{run.name}")
         runs.append(run)
     order = {spec: i for i, spec in enumerate(NAMES)}  # PQL's variants first, in the paper's order
-    runs.sort(key=lambda r: (order.get(r.spec.split("+")[0], len(order)), r.spec, r.seed))
+    runs.sort(key=lambda r: (order.get(parse_variant(r.spec)[0], len(order)), r.spec, r.seed))
     return collect(Sweep(results_dir.parent, results_dir, match_settings=False), runs)
 
 
@@ -134,6 +134,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
         if matrix is not None:
             finals[spec], seeds_used[spec] = matrix, seeds
     rng = np.random.RandomState(seed)
+    iqm = lambda x: np.array([metrics.aggregate_iqm(x)])  # noqa: E731
     across: dict = {}
     if finals:  # rliable draws from numpy's global generator: see _numpy_seeded
         with _numpy_seeded(seed):
@@ -154,7 +155,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
                 if any([s for s, _ in c] != steps for task_curves in curves for c in task_curves):
                     continue  # runs evaluated at different steps: no common curve
                 per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
-                p, ci = rly.get_interval_estimates(per_step, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=rng)
+                p, ci = rly.get_interval_estimates(per_step, iqm, reps=reps, random_state=rng)
                 across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
                                          "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
     # each task's own IQM over its own seeds (every seed it has, not only those every task has); its own
@@ -164,8 +165,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             if len(row["final"]) > 1:
                 matrix = {spec: np.array(row["final"])[:, None] / 100.0}
                 with _numpy_seeded(seed):
-                    p, ci = rly.get_interval_estimates(matrix, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-                                                       random_state=np.random.RandomState(seed))
+                    p, ci = rly.get_interval_estimates(matrix, iqm, reps=reps, random_state=np.random.RandomState(seed))
                 per_task[task][spec].update(iqm=100 * p[spec][0], iqm_ci=(100 * ci[spec][:, 0]).tolist())
     return {"tasks": tasks, "methods": specs, "per_task": per_task, "across_tasks": across,
             "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}
@@ -285,21 +285,3 @@ def write(result: dict, prefix: pathlib.Path, title: str = "Learning quality") -
         paths.append(plot_table(result, prefix.with_name(prefix.name + "-table.png")))
     return paths
 
-
-def hardware(device: str = "cpu") -> str:
-    """The machine by its properties (CPU model, cores, GPU), for result files."""
-    import os
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    text = f"{cpu}, {os.cpu_count()} cores"
-    if device.startswith("cuda"):
-        import torch
-
-        text += f", {torch.cuda.get_device_name()}"
-    return text + f", device {device}"

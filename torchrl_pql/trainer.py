@@ -371,41 +371,50 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
 # ----------------------------------------------------------------------------- runs by name
 
 
-def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True,
-                       data_dir=None) -> tuple[PQLConfig, OfflineDataset]:
-    """A run's configuration as ``torchrl-pql train`` builds it, and its dataset, loaded.
+def configure(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True) -> PQLConfig:
+    """A run's configuration as ``torchrl-pql train`` builds it, in one merge, validated.
 
     In order: the config's defaults, the dataset's per-task preset
     (``torchrl_pql.presets``, unless ``preset=False``), ``values`` (dotted keys) and
-    ``overrides`` (``"key=value"`` strings), so what the caller names wins: one merge, checked
-    before the dataset is loaded.
+    ``overrides`` (``"key=value"`` strings), so what the caller names wins.
     """
     from torchrl_pql.config import apply
-    from torchrl_pql.data import default_data_dir, hub_name, load_dataset
+    from torchrl_pql.data import hub_name
     from torchrl_pql.presets import task_preset
 
     if ":" not in dataset and pathlib.Path(dataset).expanduser().is_file():  # kept absolute: config.json reads from anywhere
         dataset = str(pathlib.Path(dataset).expanduser().resolve())
-    cfg = apply(PQLConfig(), task_preset(hub_name(dataset)) if preset else {}, dict(values or {}), list(overrides),
-                {"data.dataset": dataset})
+    return apply(PQLConfig(), task_preset(hub_name(dataset)) if preset else {}, dict(values or {}), list(overrides),
+                 {"data.dataset": dataset})
+
+
+def load_data(cfg: PQLConfig, data_dir=None) -> OfflineDataset:
+    """``cfg``'s dataset, from ``data_dir``, ``cfg.data.data_dir`` (made absolute in ``cfg``) or the default cache."""
+    from torchrl_pql.data import default_data_dir, load_dataset
+
     resolved = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
     if cfg.data.data_dir:
         cfg.data.data_dir = str(resolved.resolve())
-    return cfg, load_dataset(dataset, data_dir=resolved, task=cfg.data.task)
+    return load_dataset(cfg.data.dataset, data_dir=resolved, task=cfg.data.task)
+
+
+def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *, preset: bool = True,
+                       data_dir=None) -> tuple[PQLConfig, OfflineDataset]:
+    """:func:`configure`, then :func:`load_data`: the configuration is checked before the dataset is loaded."""
+    cfg = configure(dataset, overrides, values, preset=preset)
+    return cfg, load_data(cfg, data_dir)
 
 
 def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:
     """A run directory's config, dataset and loss with its newest readable (or best-evaluated)
     checkpoint loaded, and that checkpoint's path."""
     from torchrl_pql.config import from_dict
-    from torchrl_pql.data import default_data_dir, load_dataset
 
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "config.json").is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
     cfg = from_dict(json.loads((run_dir / "config.json").read_text()))
-    data_dir = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
-    dataset = load_dataset(cfg.data.dataset, data_dir=data_dir, task=cfg.data.task)
+    dataset = load_data(cfg, data_dir)
     loss = build_loss(cfg, dataset)
     rotation = _rotation(cfg, run_dir)
     checkpoint = VerifiedCheckpoint(loss_module=loss)
@@ -474,4 +483,4 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     return result
 
 
-__all__ = ["make_trainer", "train", "configure_and_load", "load_run", "load_policy", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]
+__all__ = ["make_trainer", "train", "configure", "load_data", "configure_and_load", "load_run", "load_policy", "evaluate_run", "NonFiniteError", "Interrupted", "restore_latest", "flush_denormals", "denormal_flush_coverage"]

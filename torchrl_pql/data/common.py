@@ -21,6 +21,11 @@ class DatasetError(ValueError):
     """A dataset that cannot be trained on; the message names the file, key or rows."""
 
 
+def one_line(err: BaseException) -> str:
+    """``Type: message`` on one line, for an error quoted inside ours."""
+    return " ".join(f"{type(err).__name__}: {err}".split())
+
+
 def default_data_dir() -> pathlib.Path:
     """``$TORCHRL_PQL_DATA``, else ``$XDG_CACHE_HOME/torchrl_pql`` (``~/.cache/torchrl_pql``)."""
     if os.environ.get(DATA_DIR_ENV):

@@ -10,7 +10,7 @@ import numpy as np
 from tensordict import TensorDict
 
 from torchrl_pql._compat import CheckedD4RLExperienceReplay, environment_restored
-from torchrl_pql.data.common import DatasetError, OfflineDataset, to_unit_actions, transitions, validate_transitions
+from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, to_unit_actions, transitions, validate_transitions
 
 
 # D4RL's gym-mujoco environments and the Gymnasium environment each evaluates on (see load_d4rl).
@@ -100,7 +100,6 @@ def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> Offlin
     references (:data:`D4RL_REF_SCORES`).
     """
     import http.client
-    import urllib.error
 
     from torchrl.data.datasets.d4rl_infos import D4RL_DATASETS
 
@@ -119,9 +118,8 @@ def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> Offlin
                 name, check=lambda raw: check_d4rl_file(raw, file, *shapes),
                 batch_size=1, direct_download=True, root=str(root), download=download,
             )
-    except (urllib.error.URLError, http.client.HTTPException, OSError) as err:
-        reason = " ".join(f"{type(err).__name__}: {err}".split())
-        raise DatasetError(f"{where}: the download of {url} failed ({reason}); it would be saved as {target}") from err
+    except (http.client.HTTPException, OSError) as err:  # URLError is an OSError
+        raise DatasetError(f"{where}: the download of {url} failed ({one_line(err)}); it would be saved as {target}") from err
     stored = replay[:]
     obs, next_obs = stored["observation"].numpy(), stored["next", "observation"].numpy()
     terminated = stored["next", "terminated"].numpy().reshape(-1)

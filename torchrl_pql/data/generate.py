@@ -30,7 +30,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from torchrl_pql.data.ogbench import REGENERATED
+from torchrl_pql.data.ogbench import REGENERATED, validation_path
 
 ENVS = REGENERATED  # the environments whose play datasets this module makes
 MAX_EPISODE_STEPS = 1001
@@ -99,16 +99,10 @@ def _episode(args: tuple[str, int, int]) -> dict[str, np.ndarray]:
     seed_seq = np.random.SeedSequence([seed, index])
     np.random.seed(seed_seq.generate_state(1)[0])
     env_seed = int(seed_seq.generate_state(2)[1])
-    first = True
     while True:
-        ob, info = env.reset(seed=env_seed) if first else env.reset()
-        first = False
-        if env_name == "cube-single":
-            p_stack = 0.0
-        elif env_name == "cube-double":
-            p_stack = np.random.uniform(0.0, 0.25)
-        else:
-            p_stack = 0.5
+        ob, info = env.reset(seed=env_seed)
+        env_seed = None  # a scene episode that is redone continues the environment's generator
+        p_stack = np.random.uniform(0.0, 0.25) if env_name == "cube-double" else 0.0 if env_name == "cube-single" else 0.5
         agent = oracles[info["privileged/target_task"]]
         agent.reset(ob, info)
         episode = defaultdict(list)
@@ -169,7 +163,7 @@ def generate_dataset(
     out_dir = pathlib.Path(out_dir).expanduser()
     out_dir.mkdir(parents=True, exist_ok=True)
     train_path = out_dir / dataset_filename(env, episodes)
-    val_path = train_path.with_name(train_path.name.replace(".npz", "-val.npz"))
+    val_path = validation_path(train_path)
     if train_path.exists() and val_path.exists() and not overwrite:
         return train_path
     num_val = max(episodes // 10, 1)

@@ -6,7 +6,7 @@ import pathlib
 import numpy as np
 
 from torchrl_pql._compat import import_gymnasium_robotics, quiet_hub_retries, repair_minari_storage
-from torchrl_pql.data.common import DatasetError, OfflineDataset, to_unit_actions, transitions, validate_transitions
+from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, to_unit_actions, transitions, validate_transitions
 
 
 def observation_order(observation) -> list[tuple[str, ...]]:
@@ -83,9 +83,8 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
         with quiet_hub_retries():  # its per-retry warnings would precede our one-line error
             dataset = minari.load_dataset(dataset_id, download=not local)
     except Exception as err:  # minari raises several types for unknown or unreachable ids
-        reason = " ".join(f"{type(err).__name__}: {err}".split())
         target = minari.storage.get_dataset_path(dataset_id)
-        raise DatasetError(f"{where}: Minari could not load it ({reason}); it would be saved in {target}") from err
+        raise DatasetError(f"{where}: Minari could not load it ({one_line(err)}); it would be saved in {target}") from err
     expected, order = _minari_arrays(dataset)
     validate_transitions({"/".join(k) if isinstance(k, tuple) else k: v for k, v in expected.items()}, where)
     replay = torchrl_load_dataset(  # torchrl's own minari prefix: MinariExperienceReplay

@@ -13,7 +13,7 @@ from torchrl.data import TensorStorage
 from torchrl.data.datasets import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers import RandomSampler
 
-from torchrl_pql.data.common import DatasetError, OfflineDataset, default_data_dir, to_unit_actions, transitions, validate_transitions
+from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, default_data_dir, to_unit_actions, transitions, validate_transitions
 
 OGBENCH_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 # The play datasets ``torchrl-pql generate`` makes by OGBench's own procedure (torchrl_pql.data.generate).
@@ -88,7 +88,7 @@ def parse_ogbench_name(name: str, task: int | None = None) -> OGBenchName:
     return OGBenchName(env, match["type"], task)
 
 
-def _val_path(path: pathlib.Path) -> pathlib.Path:
+def validation_path(path: pathlib.Path) -> pathlib.Path:
     return path.with_name(path.name.replace(".npz", "-val.npz"))  # as ogbench.make_env_and_datasets names it
 
 
@@ -99,26 +99,24 @@ def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
     A failed download is one line naming the file, where it would be saved and, for the
     manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
     import http.client
-    import urllib.error
 
     import ogbench
     from ogbench.utils import DATASET_URL
 
     path = root / f"{name.dataset}.npz"
-    if path.exists() and _val_path(path).exists():
+    if path.exists() and validation_path(path).exists():
         return path
     try:
         ogbench.download_datasets([name.dataset], dataset_dir=str(root))
-    except (urllib.error.URLError, http.client.HTTPException, OSError) as err:
+    except (http.client.HTTPException, OSError) as err:  # URLError is an OSError
         for partial in root.glob(f"{name.dataset}*.npz.tmp"):  # what the downloader leaves behind
             partial.unlink()
         if not path.exists():  # (a training file without its -val.npz trains without validation data)
             hint = ""
             if name.type == "play" and name.env in REGENERATED:
                 hint = f"; or make it here with `torchrl-pql generate {name.env} --data-dir {root.parent}`"
-            reason = " ".join(f"{type(err).__name__}: {err}".split())
             raise DatasetError(
-                f"ogbench: {path.name} is missing and its download from {DATASET_URL}/{path.name} failed ({reason}); "
+                f"ogbench: {path.name} is missing and its download from {DATASET_URL}/{path.name} failed ({one_line(err)}); "
                 f"it would be saved as {path}{hint}"
             ) from err
     return path
@@ -180,7 +178,7 @@ def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> O
     env = ogbench.make_env_and_datasets(parsed.singletask, env_only=True)
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
     data, clipped = _ogbench_split(path, parsed, env, low, high)
-    val_path = _val_path(path)
+    val_path = validation_path(path)
     validation, note = None, f"none: {val_path} is missing, training without validation data"
     if val_path.exists():
         validation, _ = _ogbench_split(val_path, parsed, env, low, high)
