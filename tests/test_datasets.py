@@ -1,9 +1,10 @@
-"""Datasets: OGBench files generated here, a Minari dataset created here, bad inputs."""
+"""Datasets: the committed OGBench, Minari and D4RL fixtures (tests/fixtures/data), a Pendulum
+Minari dataset created here, bad inputs."""
 import numpy as np
 import pytest
 import torch
 
-from helpers import create_minari_dataset
+from helpers import CUBE, FIXTURES, MINARI_FIXTURES, copy_fixtures, create_minari_dataset, read_hdf5
 from torchrl_pql.data import DatasetError, load_dataset
 from torchrl_pql.data.minari import load_minari
 from torchrl_pql.data.common import normalize_actions
@@ -13,21 +14,23 @@ from torchrl_pql.data.generate import generate_dataset
 
 @pytest.fixture(scope="module")
 def ogbench_file(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "ogbench"
-    return generate_dataset("cube-single", out, episodes=2, seed=0, workers=1, progress=False)
+    """The committed cube-single file (OGBench's play procedure, 2 episodes cut to their first 51
+    rows: 100 transitions) and its -val.npz, copied here."""
+    return copy_fixtures(tmp_path_factory, CUBE, CUBE.replace(".npz", "-val.npz")) / CUBE
 
 
 @pytest.mark.slow
-def test_generation_is_seeded_and_reproducible(ogbench_file, tmp_path):
-    again = generate_dataset("cube-single", tmp_path, episodes=2, seed=0, workers=2, progress=False)
-    a, b = np.load(ogbench_file), np.load(again)
+def test_generation_is_seeded_and_reproducible(tmp_path):
+    made = generate_dataset("cube-single", tmp_path / "w1", episodes=2, seed=0, workers=1, progress=False)
+    again = generate_dataset("cube-single", tmp_path / "w2", episodes=2, seed=0, workers=2, progress=False)
+    a, b = np.load(made), np.load(again)
     assert sorted(a.files) == ["actions", "observations", "qpos", "qvel", "terminals"]
     for key in a.files:
         assert np.array_equal(a[key], b[key]), key  # same seed, same file, any worker count
     assert a["observations"].shape == (2 * 1001, 28) and a["observations"].dtype == np.float32
     assert a["terminals"].dtype == bool and a["terminals"].sum() == 2
     assert np.abs(a["actions"]).max() <= 1
-    val = np.load(str(ogbench_file).replace(".npz", "-val.npz"))
+    val = np.load(str(made).replace(".npz", "-val.npz"))
     assert val["observations"].shape[0] == 1001
     import random
 
@@ -39,19 +42,44 @@ def test_generation_is_seeded_and_reproducible(ogbench_file, tmp_path):
     assert (np.random.rand(), random.random()) == expected  # in-process, the global generators are left as found
 
 
+@pytest.mark.slow
+def test_the_committed_fixtures_are_what_their_procedures_make(tmp_path):
+    """Every file of tests/fixtures/data is what helpers.write_fixtures makes now (OGBench's
+    procedure, the real environments): the same files, holding the same arrays (HDF5 files as
+    read back, datasets and attributes, not as bytes)."""
+    import json
+
+    from helpers import write_fixtures
+
+    def read(path):
+        if path.suffix == ".npz":
+            with np.load(path) as file:
+                return dict(file)
+        return read_hdf5(path) if path.suffix == ".hdf5" else json.loads(path.read_text())
+
+    write_fixtures(tmp_path)
+    files = sorted(path.relative_to(FIXTURES) for path in FIXTURES.rglob("*") if path.is_file() and path.name != "README.md")
+    assert sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*") if path.is_file()) == files
+    for name in files:
+        committed, made = read(FIXTURES / name), read(tmp_path / name)
+        assert committed.keys() == made.keys(), name
+        for key in committed:
+            assert np.array_equal(committed[key], made[key]), (name, key)
+
+
 def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
     data = load_dataset(str(ogbench_file))
     assert data.name == "ogbench:cube-single-play-singletask-task2-v0" and data.hub == "ogbench"
     td = data.data
-    assert td.shape[0] == 2 * 1000  # OGBench drops each episode's last observation
-    assert td["next", "reward"].dtype == torch.float32 and td["next", "reward"].shape == (2000, 1)
+    assert td.shape[0] == 2 * 50  # OGBench drops each episode's last observation
+    assert td["next", "reward"].dtype == torch.float32 and td["next", "reward"].shape == (100, 1)
     assert set(td["next", "reward"].unique().tolist()) <= {-1.0, 0.0}
     # OGBench's mask: terminated exactly where the task succeeds (reward 0).
     assert torch.equal(td["next", "terminated"], td["next", "reward"] == 0)
     assert td["next", "done"].sum() >= 2
     assert td["action"].abs().max() <= 1 - 1e-5
-    assert torch.equal(td["observation"][1:1000], td["next", "observation"][:999])
-    assert "transitions  2,000" in data.summary() and "episodes     2" in data.summary()
+    assert torch.equal(td["observation"][1:50], td["next", "observation"][:49])
+    assert "transitions  100" in data.summary() and "episodes     2" in data.summary()
     buffer = data.replay_buffer(64)
     batch = buffer.sample()
     assert batch.shape == (64,) and ("next", "terminated") in batch.keys(True)
@@ -67,7 +95,7 @@ def test_ogbench_relabelling_marks_the_task_successes(ogbench_file, tmp_path):
     env.reset()
     target = env.unwrapped._data.mocap_pos.copy()[0]
     arrays = dict(np.load(ogbench_file))
-    rows = np.arange(300, 340)
+    rows = np.arange(20, 40)
     arrays["qpos"][rows, 14:17] = target  # the cube's position (OGBench's qpos layout)
     path = tmp_path / ogbench_file.name
     np.savez(path, **arrays)
@@ -278,15 +306,14 @@ def test_ogbench_download_offline_is_one_line(tmp_path, no_network):
 
 @pytest.fixture(scope="module")
 def antmaze_files(tmp_path_factory):
-    """Random-action antmaze-large episodes in OGBench format under the official name;
-    one state of the training file is moved onto task 1's goal."""
+    """The committed random-action antmaze-large episodes in OGBench format under the official
+    name (2 x 30 steps, the -val.npz 1 x 30), copied here; one state of the training file is
+    moved onto task 1's goal."""
     import ogbench
 
-    from helpers import write_random_ogbench_locomotion
-
-    root = tmp_path_factory.mktemp("antmaze")
-    train = write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0.npz", "antmaze-large-v0", episodes=2, steps=60)
-    write_random_ogbench_locomotion(root / "antmaze-large-navigate-v0-val.npz", "antmaze-large-v0", episodes=1, steps=60, seed=1)
+    names = ("antmaze-large-navigate-v0.npz", "antmaze-large-navigate-v0-val.npz")
+    root = copy_fixtures(tmp_path_factory, *(f"ogbench/{name}" for name in names)) / "ogbench"
+    train = dict(np.load(root / names[0]))
     env = ogbench.make_env_and_datasets("antmaze-large-navigate-singletask-task1-v0", env_only=True)
     env.reset(seed=0)
     train["qpos"][10, :2] = env.unwrapped.cur_goal_xy
@@ -313,7 +340,7 @@ def test_ogbench_download_uses_ogbench_s_downloader(antmaze_files, tmp_path, mon
     data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
     assert asked == [f"https://rail.eecs.berkeley.edu/datasets/ogbench/antmaze-large-navigate-v0{s}.npz" for s in ("", "-val")]
     assert (tmp_path / "ogbench" / "antmaze-large-navigate-v0-val.npz").exists()
-    assert data.name == "ogbench:antmaze-large-navigate-singletask-task1-v0" and data.data.shape[0] == 2 * 59
+    assert data.name == "ogbench:antmaze-large-navigate-singletask-task1-v0" and data.data.shape[0] == 2 * 29
     load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)  # cached: no second download
     assert len(asked) == 2
     # Only the -val.npz missing: OGBench's downloader asks for it alone; offline, training goes on without it.
@@ -332,21 +359,21 @@ def test_antmaze_by_name_relabels_like_ogbench(antmaze_files, tmp_path, no_netwo
     shutil.copytree(root, tmp_path / "ogbench")
     data = load_dataset("ogbench:antmaze-large-navigate-singletask-v0", data_dir=tmp_path)
     td = data.data
-    assert td.shape[0] == 2 * 59 and data.observation_dim == 29 and data.action_dim == 8
+    assert td.shape[0] == 2 * 29 and data.observation_dim == 29 and data.action_dim == 8
     # Reward and mask of the state before the action (OGBench 1.2): only row 10 is on the goal.
     reward = td["next", "reward"].squeeze(-1)
     assert reward[10] == 0 and (reward[torch.arange(len(reward)) != 10] == -1).all()
     assert torch.equal(td["next", "terminated"].squeeze(-1), reward == 0)
-    np.testing.assert_array_equal(td["observation"][:59].numpy(), train["observations"][:59])
-    np.testing.assert_array_equal(td["action"][:59].numpy(), np.clip(train["actions"][:59], -1 + 1e-5, 1 - 1e-5))
-    assert "validation   59 transitions" in data.summary()
+    np.testing.assert_array_equal(td["observation"][:29].numpy(), train["observations"][:29])
+    np.testing.assert_array_equal(td["action"][:29].numpy(), np.clip(train["actions"][:29], -1 + 1e-5, 1 - 1e-5))
+    assert "validation   29 transitions" in data.summary()
 
 
 def test_npz_without_val_trains_without_validation(ogbench_file, tmp_path):
     path = tmp_path / "cube-single-noval.npz"
     path.write_bytes(ogbench_file.read_bytes())
     data = load_dataset(str(path))
-    assert data.validation is None and data.data.shape[0] == 2000
+    assert data.validation is None and data.data.shape[0] == 100
     assert f"validation   none: {tmp_path / 'cube-single-noval-val.npz'} is missing, training without validation data" in data.summary()
 
 
@@ -370,13 +397,14 @@ def test_minari_remote_clients_construct_and_fail_only_on_the_connection(tmp_pat
     assert "ImportError" not in message and "not installed" not in message
 
 
-# Each family on a dataset made here with minari.DataCollector on the real environment.
+# Each family on a committed dataset made with minari.DataCollector on the real environment
+# (MINARI_FIXTURES: dataset id and environment).
 FAMILIES = {
-    "hopper": ("pqltest/hopper/random-v0", "Hopper-v5", 11, None),
-    "pen": ("pqltest/pen/random-v0", "AdroitHandPen-v1", 45, None),
-    "antmaze": ("pqltest/antmaze/random-v0", "AntMaze_UMaze-v5", 109, (("observation",), ("achieved_goal",), ("desired_goal",))),
+    "hopper": (*MINARI_FIXTURES["hopper"], 11, None),
+    "pen": (*MINARI_FIXTURES["pen"], 45, None),
+    "antmaze": (*MINARI_FIXTURES["antmaze"], 109, (("observation",), ("achieved_goal",), ("desired_goal",))),
     # nested: each goal is a dict of the 7 tasks' states (17 numbers), D4RL Kitchen's form
-    "kitchen": ("pqltest/kitchen/random-v0", "FrankaKitchen-v1", 59 + 2 * 17, (("observation",), *(
+    "kitchen": (*MINARI_FIXTURES["kitchen"], 59 + 2 * 17, (("observation",), *(
         (goal, task) for goal in ("achieved_goal", "desired_goal")
         for task in ("bottom burner", "hinge cabinet", "kettle", "light switch", "microwave", "slide cabinet", "top burner")))),
 }
@@ -384,11 +412,17 @@ FAMILIES = {
 
 @pytest.fixture(scope="module")
 def minari_families_made(minari_made):
-    from helpers import create_minari_env_dataset
+    """The committed datasets (3 episodes of 25 steps each), copied beside the Pendulum dataset."""
+    import shutil
+
+    import minari
+
+    from helpers import minari_datasets_path
 
     _, root = minari_made  # the same MINARI_DATASETS_PATH as the Pendulum dataset
-    return {family: create_minari_env_dataset(root / "datasets", dataset_id, env_id, episodes=3, steps=25)
-            for family, (dataset_id, env_id, _, _) in FAMILIES.items()}, root
+    shutil.copytree(FIXTURES / "minari", root / "datasets", dirs_exist_ok=True)
+    with minari_datasets_path(root / "datasets"):
+        return {family: minari.load_dataset(dataset_id) for family, (dataset_id, *_) in FAMILIES.items()}, root
 
 
 @pytest.fixture
@@ -522,7 +556,7 @@ def test_antmaze_by_name_trains_and_evaluates_through_the_cli(antmaze_files, tmp
     result = json.loads(capsys.readouterr().out)
     assert result["episode_length"] == 1000 and result["success"] in (0.0, 100.0)
     assert main(["info", "ogbench:antmaze-large-navigate-v0", "--data-dir", str(tmp_path)]) == 0
-    assert "validation   59 transitions" in capsys.readouterr().out
+    assert "validation   29 transitions" in capsys.readouterr().out
 
 
 # ----------------------------------------------------------------------------- D4RL gym-mujoco
@@ -532,12 +566,11 @@ D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/hopp
 
 @pytest.fixture(scope="module")
 def d4rl_file(tmp_path_factory):
-    """Random-action Hopper-v4 episodes in D4RL's v2 layout under the name of D4RL's file:
-    one ends by termination, two by a timeout, and the last is cut off without a flag."""
-    from helpers import write_random_d4rl_locomotion
-
-    root = tmp_path_factory.mktemp("d4rl")
-    arrays = write_random_d4rl_locomotion(root / "hopper_medium_replay-v2.hdf5")
+    """The committed random-action Hopper-v4 episodes in D4RL's v2 layout under the name of
+    D4RL's file, copied here: one ends by termination, two by a timeout, and the last is cut
+    off without a flag."""
+    root = copy_fixtures(tmp_path_factory, "d4rl/hopper_medium_replay-v2.hdf5") / "d4rl"
+    arrays = read_hdf5(root / "hopper_medium_replay-v2.hdf5")
     ends = np.nonzero(arrays["terminals"] | arrays["timeouts"])[0]
     assert arrays["terminals"][ends].tolist() == [True, False, False] and not arrays["timeouts"][-1]  # the layout above
     return root, arrays
@@ -765,7 +798,7 @@ def test_info_prints_the_summary_of_an_npz_a_minari_and_a_d4rl_dataset(ogbench_f
 
     assert main(["info", str(ogbench_file)]) == 0
     out = capsys.readouterr().out
-    assert "transitions  2,000\nepisodes     2\nobservation  28\naction       5 (" in out  # 2 play episodes of 1000 steps
+    assert "transitions  100\nepisodes     2\nobservation  28\naction       5 (" in out  # 2 play episodes of 50 steps
     assert out.splitlines()[0] == "dataset      ogbench:cube-single-play-singletask-task2-v0" and "validation   " in out
     datasets, root = minari_families
     family = next(iter(FAMILIES))

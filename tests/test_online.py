@@ -1,6 +1,6 @@
 """Online fine-tuning after the offline phase (torchrl_pql/online.py): a torchrl Collector on the
 dataset's environment, OfflineToOnlineTrainer, the offline/online replay buffer, resume across
-the boundary. On cube-single from a tiny generated dataset."""
+the boundary. On cube-single from the committed tiny dataset (tests/fixtures/data)."""
 import os
 import signal
 
@@ -8,18 +8,17 @@ import pytest
 import torch
 from torchrl.checkpoint import Checkpoint
 
+from helpers import CUBE, copy_fixtures
 from test_trainer import checkpoint_files, config
 from torchrl_pql.data import load_dataset
-from torchrl_pql.data.generate import generate_dataset
 from torchrl_pql.online import make_replay_buffer
 from torchrl_pql.trainer import Interrupted, make_trainer, train
 
 
 @pytest.fixture(scope="module")
 def cube(tmp_path_factory):
-    """2 cube-single play episodes (2,000 transitions), OGBench's task 2."""
-    path = generate_dataset("cube-single", tmp_path_factory.mktemp("cube"), episodes=2, seed=0, workers=1, progress=False)
-    return load_dataset(str(path))
+    """2 cube-single play episodes cut to 50 steps each (100 transitions), OGBench's task 2."""
+    return load_dataset(str(copy_fixtures(tmp_path_factory, CUBE, CUBE.replace(".npz", "-val.npz")) / CUBE))
 
 
 @pytest.fixture(autouse=True)
@@ -83,8 +82,8 @@ def test_online_transitions_reach_the_buffer_and_the_loss(cube, tmp_path):
     online_rows = rows_of(online)
     seen = [sum(row.numpy().tobytes() in online_rows for row in batch) for batch in batches]
     assert len(seen) == 320 and sum(seen[:20]) == 0  # offline steps sample the dataset only
-    # uniform over 2,000 offline + k online rows: batch k has 32 k / (2000 + k) online rows on average
-    expected = sum(32 * k / (2000 + k) for k in range(1, 301))
+    # uniform over 100 offline + k online rows: batch k has 32 k / (100 + k) online rows on average
+    expected = sum(32 * k / (100 + k) for k in range(1, 301))
     assert 0.75 * expected < sum(seen[20:]) < 1.25 * expected
     assert trainer.train_log.history["train"][-1]["online_frames"] == 300
 

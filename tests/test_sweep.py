@@ -14,10 +14,11 @@ TINY = ("networks.hidden_sizes=[16]", "data.batch_size=32", "logger.interval=2",
 
 @pytest.fixture(scope="module")
 def cube(tmp_path_factory):
-    """A 2-episode cube-single play dataset (OGBench's procedure), by path."""
-    from torchrl_pql.data.generate import generate_dataset
+    """The committed 2-episode cube-single play dataset (OGBench's procedure, cut to 50 steps an
+    episode), copied here, by path."""
+    from helpers import CUBE, copy_fixtures
 
-    return str(generate_dataset("cube-single", tmp_path_factory.mktemp("sweep-data"), episodes=2, seed=0, workers=1, progress=False))
+    return str(copy_fixtures(tmp_path_factory, CUBE, CUBE.replace(".npz", "-val.npz")) / CUBE)
 
 
 def test_grid_names_and_order():

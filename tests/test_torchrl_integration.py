@@ -7,7 +7,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms import FQLTrainer
 
-from helpers import ACT, OBS, make_batch
+from helpers import ACT, CUBE, FIXTURES, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
 from torchrl_pql.config import PQLLossConfig, make_pql_loss
 
@@ -137,14 +137,12 @@ def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
     from tensordict.nn import TensorDictModule
 
     import torchrl_pql
-    from torchrl_pql.data.generate import generate_dataset
 
-    made = generate_dataset("cube-single", tmp_path / "made", episodes=2, workers=1, progress=False)
-    for suffix in ("", "-val"):  # under the official name, as OGBench's downloader saves it
-        shutil.copy(made.with_name(made.stem + suffix + ".npz"), tmp_path / f"cube-single-play-v0{suffix}.npz")
+    for suffix in ("", "-val"):  # the committed 2-episode file, under the official name, as OGBench's downloader saves it
+        shutil.copy(FIXTURES / CUBE.replace(".npz", f"{suffix}.npz"), tmp_path / f"cube-single-play-v0{suffix}.npz")
 
     buffer = load_dataset("ogbench:cube-single-play-singletask-task2-v0", batch_size=32, root=tmp_path)
-    assert isinstance(buffer, torchrl_pql.OGBenchExperienceReplay) and len(buffer) == 2000
+    assert isinstance(buffer, torchrl_pql.OGBenchExperienceReplay) and len(buffer) == 100
     # the buffer's storage is the loaded transitions, not a second copy of them
     assert buffer[:]["observation"].data_ptr() == buffer.offline.data["observation"].data_ptr()
     batch = buffer.sample()
