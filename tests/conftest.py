@@ -79,6 +79,13 @@ for _module in ("gymnasium_robotics", "minari.data_collector", "jax"):
     __import__(_module)
 
 
+# One torch thread for the suite (a test that needs more sets trainer.threads): its networks are tiny,
+# one thread runs them faster than two, and a two-thread OpenMP team beside other CPU work waits for its
+# descheduled partner at every parallel operation (a 32-unit MLP's step took 133 ms instead of 2.5 on
+# the 2-core machine beside two training runs).
+torch.set_num_threads(1)
+
+
 def process_state() -> dict:
     """What a test must leave as it found it: the environment variables (but pytest's own and
     inductor's private bookkeeping), torch's thread count and whether this thread flushes

@@ -410,7 +410,7 @@ def test_a_checkpoint_of_release_0_1_0_resumes_exactly(tmp_path):
             assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-7), (got["step"], key)
 
 
-def test_training_leaves_the_global_generators_as_it_found_them(tmp_path):
+def test_training_leaves_the_global_generators_and_the_thread_count_as_it_found_them(tmp_path):
     import random
 
     import numpy as np
@@ -418,5 +418,7 @@ def test_training_leaves_the_global_generators_as_it_found_them(tmp_path):
     np.random.seed(7), random.seed(7), torch.manual_seed(7)
     expected = np.random.rand(), random.random(), torch.rand(()).item()
     np.random.seed(7), random.seed(7), torch.manual_seed(7)
-    train(config(tmp_path, steps=2), synthetic_dataset())  # seeds all three with trainer.seed inside
+    threads = torch.get_num_threads()
+    train(config(tmp_path, steps=2, threads=threads + 1), synthetic_dataset())  # seeds all three with trainer.seed inside
     assert (np.random.rand(), random.random(), torch.rand(()).item()) == expected
+    assert torch.get_num_threads() == threads
