@@ -105,15 +105,20 @@ def test_embedded_default(data_dir, tmp_path, capsys, monkeypatch):
     import torchrl_pql.cli as cli
 
     monkeypatch.setattr(cli, "EMBEDDED_EPISODES", 2)
+    monkeypatch.chdir(data_dir.parent)  # a relative --data-dir: the run still names its data by an absolute path
     run = tmp_path / "default"
-    argv = ["train", "--data-dir", str(data_dir), "--run-dir", str(run), "--steps", "2", *TINY, "--eval-episodes", "0"]
+    argv = ["train", "--data-dir", data_dir.name, "--run-dir", str(run), "--steps", "2", *TINY, "--eval-episodes", "0"]
     assert main(argv) == 0
     config = json.loads((run / "config.json").read_text())
-    assert config["data"]["dataset"].endswith("ogbench/cube-single-play-2ep-v0.npz")
+    assert config["data"]["dataset"] == str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz")
     assert config["eval"]["interval"] == cli.EMBEDDED_DEFAULT["eval.interval"] and config["trainer"]["steps"] == 2
     assert config["networks"]["hidden_sizes"] == [16, 16] and config["loss"]["alpha"] == 300.0
     assert config["trainer"]["compile"] is True  # the default trains a torch.compile'd loss
     assert "metrics" in capsys.readouterr().out
+    for empty in ("data.dataset=", "data.dataset=null"):  # an empty dataset override is no dataset: the default
+        other = tmp_path / empty.replace("=", "-")
+        assert main([*argv[:3], "--run-dir", str(other), "--steps", "1", *TINY, "--eval-episodes", "0", "--no-compile", empty]) == 0
+        assert json.loads((other / "config.json").read_text())["data"]["dataset"] == config["data"]["dataset"]
 
 
 def test_minari_train_and_eval(tmp_path, capsys, monkeypatch):

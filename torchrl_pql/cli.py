@@ -23,6 +23,8 @@ import json
 import pathlib
 import sys
 
+from omegaconf import OmegaConf
+
 from torchrl_pql._compat import RenderError
 from torchrl_pql.config import PQLConfig, leaves
 from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
@@ -185,13 +187,15 @@ def cmd_train(args, overrides: list[str]) -> int:
     from torchrl_pql.trainer import configure, load_data, train
 
     values = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
-    spec = args.dataset or next((o.split("=", 1)[1] for o in reversed(overrides) if o.startswith("data.dataset=")), None)
-    if spec is None:  # the embedded default: its settings under the user's, then its data
+    named = [o for o in overrides if o.partition("=")[0] == "data.dataset"]  # the dataset as an override, parsed
+    spec = args.dataset or (OmegaConf.from_dotlist(named[-1:]).data.dataset if named else None)
+    if not spec:  # the embedded default: its settings under the user's, then its data
         values = {**EMBEDDED_DEFAULT, **values}
     cfg = configure(spec or dataset_filename(EMBEDDED_ENV, EMBEDDED_EPISODES), overrides, values, preset=not args.no_preset)
     data_dir = _data_dir(cfg.data.data_dir)
-    if spec is None:
-        cfg.data.dataset = str(generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0))
+    if not spec:  # absolute, as configure keeps a file's path: config.json reads from anywhere
+        made = generate_dataset(EMBEDDED_ENV, data_dir / "ogbench", episodes=EMBEDDED_EPISODES, seed=0)
+        cfg.data.dataset = str(made.expanduser().resolve())
     dataset = load_data(cfg, data_dir)
     print(dataset.summary(), flush=True)
     cfg.trainer.run_dir = _resolve_run_dir(cfg, dataset.name, data_dir, args.resume)

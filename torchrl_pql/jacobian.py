@@ -108,18 +108,18 @@ class JacobianRegularizer(nn.Module):
 
         def number(value, integer: bool = False) -> bool:  # bools are ints to Python, not here
             kinds = int if integer else (int, float)
-            return isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
+            return isinstance(value, kinds) and not isinstance(value, bool) and (isinstance(value, int) or math.isfinite(value))
 
         checks = (
             ("weight", weight, number(weight) and weight >= 0, "a finite number >= 0"),
             ("num_probes", num_probes, number(num_probes, True) and num_probes >= 1, "an integer >= 1"),
+            *((name, value, value in allowed, f"one of {allowed}") for name, value, allowed in (
+                ("estimator", estimator, ESTIMATORS), ("probe", probe, PROBES), ("penalty", penalty, PENALTIES),
+                ("time", time, TIME_MODES), ("target", target, TARGETS))),
             ("batch_fraction", batch_fraction, number(batch_fraction) and 0 < batch_fraction <= 1, "in (0, 1]"),
             ("per_coordinate", per_coordinate, isinstance(per_coordinate, bool), "True or False"),
             ("warmup_steps", warmup_steps, number(warmup_steps, True) and warmup_steps >= 0, "an integer >= 0"),
             ("time_power", time_power, number(time_power) and time_power >= 0, "a finite number >= 0"),
-            *((name, value, value in allowed, f"one of {allowed}") for name, value, allowed in (
-                ("estimator", estimator, ESTIMATORS), ("probe", probe, PROBES), ("penalty", penalty, PENALTIES),
-                ("time", time, TIME_MODES), ("target", target, TARGETS))),
         )
         for name, value, ok, expected in checks:
             if not ok:

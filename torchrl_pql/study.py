@@ -133,31 +133,30 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
         matrix, seeds = _matrix(table, spec, tasks)
         if matrix is not None:
             finals[spec], seeds_used[spec] = matrix, seeds
-    rng = np.random.RandomState(seed)
     iqm = lambda x: np.array([metrics.aggregate_iqm(x)])  # noqa: E731
+    iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
+    taus = np.linspace(0.0, 1.0, 21)
     across: dict = {}
-    if finals:  # rliable draws from numpy's global generator: see _numpy_seeded
+    for spec, matrix in finals.items():
+        # each method's own draws (rliable also draws from numpy's global generator: see _numpy_seeded),
+        # so that a method added to the table leaves the others' intervals as they were
         with _numpy_seeded(seed):
-            iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
-            points, intervals = rly.get_interval_estimates(finals, iqm_mean, reps=reps, random_state=rng)
-            taus = np.linspace(0.0, 1.0, 21)
-            profiles, profile_cis = rly.create_performance_profile(finals, taus, reps=reps)
-            for spec in finals:
-                across[spec] = {
-                    "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
-                    "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
-                    "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(),
-                                "ci": profile_cis[spec].tolist()},
-                }
-            for spec in finals:
-                curves = [table[t][spec]["curves"] for t in tasks]
-                steps = [s for s, _ in curves[0][0]]
-                if any([s for s, _ in c] != steps for task_curves in curves for c in task_curves):
-                    continue  # runs evaluated at different steps: no common curve
-                per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
-                p, ci = rly.get_interval_estimates(per_step, iqm, reps=reps, random_state=rng)
-                across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
-                                         "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
+            rng = np.random.RandomState(seed)
+            points, intervals = rly.get_interval_estimates({spec: matrix}, iqm_mean, reps=reps, random_state=rng)
+            profiles, profile_cis = rly.create_performance_profile({spec: matrix}, taus, reps=reps)
+            across[spec] = {
+                "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
+                "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
+                "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(), "ci": profile_cis[spec].tolist()},
+            }
+            curves = [table[t][spec]["curves"] for t in tasks]
+            steps = [s for s, _ in curves[0][0]]
+            if any([s for s, _ in c] != steps for task_curves in curves for c in task_curves):
+                continue  # runs evaluated at different steps: no common curve
+            per_step = {f"{i}": _matrix(table, spec, tasks, key=lambda row, j, i=i: row["curves"][j][i][1])[0] for i in range(len(steps))}
+            p, ci = rly.get_interval_estimates(per_step, iqm, reps=reps, random_state=rng)
+            across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
+                                     "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
     # each task's own IQM over its own seeds (every seed it has, not only those every task has); its own
     # seeding, so that adding a task or seed here leaves the across-task draws as they were
     for task in tasks:

@@ -389,7 +389,8 @@ def configure(dataset: str, overrides=(), values: dict | None = None, *, preset:
 
 
 def load_data(cfg: PQLConfig, data_dir=None) -> OfflineDataset:
-    """``cfg``'s dataset, from ``data_dir``, ``cfg.data.data_dir`` (made absolute in ``cfg``) or the default cache."""
+    """``cfg``'s dataset, from ``data_dir`` or else ``cfg.data.data_dir`` or else the default cache; where
+    ``cfg.data.data_dir`` is set, it becomes that directory's absolute path."""
     from torchrl_pql.data import default_data_dir, load_dataset
 
     resolved = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
