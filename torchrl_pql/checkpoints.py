@@ -144,17 +144,14 @@ def verify(path: pathlib.Path) -> dict:
     return manifest
 
 
-def checkpoint_size(path: pathlib.Path) -> int:
-    return sum(p.stat().st_size for p in pathlib.Path(path).rglob("*") if p.is_file())
-
-
 def ensure_space(rotation: CheckpointRotation, *, step: int) -> None:
     """Raises :class:`CheckpointWriteError` (the directory, needed and free sizes, the step, the
     last good checkpoint) when the rotation's filesystem has less free space than
     :data:`SPACE_MARGIN` times the last checkpoint plus :data:`SPACE_SLACK`."""
     directory = pathlib.Path(rotation.directory)
     latest = rotation.latest()
-    needed = int(SPACE_MARGIN * (checkpoint_size(latest) if latest else 0)) + SPACE_SLACK
+    size = sum(p.stat().st_size for p in pathlib.Path(latest).rglob("*") if p.is_file()) if latest else 0
+    needed = int(SPACE_MARGIN * size) + SPACE_SLACK
     probe = directory if directory.exists() else directory.parent
     free = shutil.disk_usage(probe).free
     if free < needed:

@@ -209,10 +209,8 @@ class StepEvaluatorHook(TrainerHookBase):
 
     def latest_score(self, step: int) -> float | None:
         """The score of the evaluation of step ``step``'s weights, if it has finished."""
-        rows = [r for r in self.history["eval"] if r["step"] == step]
-        if not rows:
-            return None
-        return next(rows[-1][k] for k in ("success", "normalized_score", "return") if k in rows[-1])
+        row = next((r for r in reversed(self.history["eval"]) if r["step"] == step), None)
+        return None if row is None else next(row[k] for k in ("success", "normalized_score", "return") if k in row)
 
     def register(self, trainer, name: str = "evaluator_hook") -> None:
         self.trainer = trainer

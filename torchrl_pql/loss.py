@@ -5,7 +5,7 @@ import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import dispatch, TensorDictModule, TensorDictSequential
 from tensordict.utils import unravel_key
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 from torchrl.modules.models.flow import FlowMatchingModel
@@ -116,7 +116,7 @@ class PQLLoss(FQLLoss):
         )
         self.time_sampler = time_sampler
         self.jacobian_regularizer = jacobian_regularizer
-        self.action_dim = _last_module(flow_policy).module.action_dim
+        self.action_dim = (flow_policy[-1] if isinstance(flow_policy, TensorDictSequential) else flow_policy).module.action_dim
         self.out_keys = [
             "loss_flow",
             *(["loss_pde"] if jacobian_regularizer is not None else []),
@@ -328,6 +328,3 @@ class MissingKeyError(KeyError):
     def __str__(self) -> str:
         return str(self.args[0])
 
-
-def _last_module(policy: TensorDictModuleBase) -> TensorDictModuleBase:
-    return policy[-1] if isinstance(policy, TensorDictSequential) else policy

@@ -63,10 +63,8 @@ def policy_mlp(in_features: int, out_features: int, hidden_sizes: Sequence[int],
     critics are always :func:`mlp` for that reason. Both build the same layers in
     the same order, so a seed gives the same weights either way.
     """
-    if activation not in ACTIVATIONS:
-        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
-    if layer_norm:
-        return mlp(in_features, out_features, hidden_sizes, layer_norm=True, activation=activation)
+    if layer_norm or activation not in ACTIVATIONS:  # mlp raises on an unknown activation
+        return mlp(in_features, out_features, hidden_sizes, layer_norm=layer_norm, activation=activation)
     return _glorot(MLP(in_features, out_features, num_cells=list(hidden_sizes), activation_class=nn.GELU,
                        activation_kwargs={"approximate": "tanh" if activation == "gelu_tanh" else "none"}))
 

@@ -80,11 +80,7 @@ PAPER_DATASETS: dict[str, dict[str, str]] = {
 
 def task_preset(dataset_name: str) -> dict:
     """The merged overrides of every preset matching ``dataset_name``."""
-    merged: dict = {}
-    for pattern, overrides in TASK_PRESETS:
-        if fnmatch(dataset_name, pattern):
-            merged.update(overrides)
-    return merged
+    return {key: value for pattern, overrides in TASK_PRESETS if fnmatch(dataset_name, pattern) for key, value in overrides.items()}
 
 
 # The embedded default (`torchrl-pql train` with no dataset): OGBench's cube-single play

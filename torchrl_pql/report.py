@@ -14,13 +14,9 @@ def summary_table(metrics: dict) -> str:
         lines.append(f"{'steps':<24}{last['step']:,}")
         speeds = [row["steps_per_s"] for row in metrics["train"]]
         lines.append(f"{'steps/s (median)':<24}{float(np.median(speeds)):.1f}")
-        for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq"):
-            if key in last:
-                lines.append(f"{key:<24}{last[key]:.4g}")
-    for row in metrics["eval"][-1:]:
-        for key, value in row.items():
-            if key != "step":
-                lines.append(f"{'eval ' + key:<24}{value:.4g}")
+        lines += [f"{key:<24}{last[key]:.4g}" for key in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq")
+                  if key in last]
+    lines += [f"{'eval ' + key:<24}{value:.4g}" for row in metrics["eval"][-1:] for key, value in row.items() if key != "step"]
     return "\n".join(lines)
 
 

@@ -128,16 +128,12 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
         }
         for task in tasks
     }
-    finals, seeds_used = {}, {}
-    for spec in specs:
-        matrix, seeds = _matrix(table, spec, tasks)
-        if matrix is not None:
-            finals[spec], seeds_used[spec] = matrix, seeds
+    finals = {spec: found for spec in specs if (found := _matrix(table, spec, tasks))[0] is not None}  # spec -> (matrix, seeds)
     iqm = lambda x: np.array([metrics.aggregate_iqm(x)])  # noqa: E731
     iqm_mean = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])  # noqa: E731
     taus = np.linspace(0.0, 1.0, 21)
     across: dict = {}
-    for spec, matrix in finals.items():
+    for spec, (matrix, seeds) in finals.items():
         # each method's own draws (rliable also draws from numpy's global generator: see _numpy_seeded),
         # so that a method added to the table leaves the others' intervals as they were
         with _numpy_seeded(seed):
@@ -145,7 +141,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             points, intervals = rly.get_interval_estimates({spec: matrix}, iqm_mean, reps=reps, random_state=rng)
             profiles, profile_cis = rly.create_performance_profile({spec: matrix}, taus, reps=reps)
             across[spec] = {
-                "seeds": seeds_used[spec], "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
+                "seeds": seeds, "iqm": 100 * points[spec][0], "iqm_ci": (100 * intervals[spec][:, 0]).tolist(),
                 "mean": 100 * points[spec][1], "mean_ci": (100 * intervals[spec][:, 1]).tolist(),
                 "profile": {"tau": (100 * taus).tolist(), "fraction": profiles[spec].tolist(), "ci": profile_cis[spec].tolist()},
             }

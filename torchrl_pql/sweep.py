@@ -182,13 +182,8 @@ def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
 
 def _overrides(config: dict, prefix: str = "") -> list[str]:
     """A saved config (``to_dict``) as ``key=value`` strings, nested keys dotted."""
-    items = []
-    for key, value in config.items():
-        if isinstance(value, dict):
-            items += _overrides(value, f"{prefix}{key}.")
-        else:
-            items.append(f"{prefix}{key}={json.dumps(value)}")
-    return items
+    return [item for key, value in config.items()
+            for item in (_overrides(value, f"{prefix}{key}.") if isinstance(value, dict) else [f"{prefix}{key}={json.dumps(value)}"])]
 
 
 class SweepJob(submitit.helpers.Checkpointable):

@@ -189,19 +189,16 @@ class TargetUpdatedInStep(TargetNetUpdater):
 
 
 def make_logger(cfg: PQLConfig, run_dir: pathlib.Path):
-    if cfg.logger.backend == "none":
+    backend = cfg.logger.backend
+    if backend == "none":
         return None
     from torchrl.record.loggers import get_logger
 
-    if cfg.logger.backend == "wandb":
-        # Offline unless the user asks for WANDB_MODE=online: runs without a network; sync later.
-        # wandb.init's own mode, through torchrl's kwargs: torchrl's offline flag sets WANDB_MODE=dryrun
-        # in the process environment, which recent wandb does not take for offline without an API key.
-        return get_logger("wandb", logger_name=str(run_dir), experiment_name=run_dir.name,
-                          wandb_kwargs={"project": "torchrl_pql", "mode": os.environ.get("WANDB_MODE", "offline")})
-    if cfg.logger.backend == "tensorboard":
-        return get_logger("tensorboard", logger_name=str(run_dir), experiment_name=run_dir.name)
-    return get_logger("csv", logger_name=str(run_dir), experiment_name="logs")
+    # wandb: offline unless the user asks for WANDB_MODE=online (runs without a network; sync later), as
+    # wandb.init's own mode through torchrl's kwargs: torchrl's offline flag sets WANDB_MODE=dryrun in the
+    # process environment, which recent wandb does not take for offline without an API key.
+    wandb = {"wandb_kwargs": {"project": "torchrl_pql", "mode": os.environ.get("WANDB_MODE", "offline")}} if backend == "wandb" else {}
+    return get_logger(backend, logger_name=str(run_dir), experiment_name="logs" if backend == "csv" else run_dir.name, **wandb)
 
 
 # ----------------------------------------------------------------------------- the trainer
@@ -468,7 +465,7 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     from torchrl_pql.evaluate import evaluate
 
     if video_dir is not None:
-        from torchrl_pql.video import check_video
+        from torchrl_pql.video import check_video, record
 
         check_video(video_episodes, video_size)  # before the run is loaded and evaluated
     _, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
@@ -476,8 +473,6 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     if episodes:
         result.update(evaluate(loss.actor_network, dataset, episodes=episodes, seed=seed, progress=progress))
     if video_dir is not None:
-        from torchrl_pql.video import record
-
         videos, _ = record(loss.actor_network, dataset, video_dir, episodes=video_episodes, seed=seed, size=video_size,
                         log=lambda m: print(m, file=sys.stderr))
         result["videos"] = [str(p) for p in videos]

@@ -42,15 +42,7 @@ _worker_oracles = None
 
 def dataset_filename(env: str, episodes: int = DEFAULT_EPISODES) -> str:
     """OGBench's file name for the official size; the size is appended otherwise."""
-    stem = f"{env}-play-v0"
-    if episodes != DEFAULT_EPISODES:
-        stem = f"{env}-play-{episodes}ep-v0"
-    return f"{stem}.npz"
-
-
-def _check_env(env: str) -> None:
-    if env not in ENVS:
-        raise ValueError(f"generate: unknown environment {env!r}; choose one of {list(ENVS)}")
+    return f"{env}-play-v0.npz" if episodes == DEFAULT_EPISODES else f"{env}-play-{episodes}ep-v0.npz"
 
 
 def _make_env_and_oracles(env_name: str):
@@ -157,7 +149,8 @@ def generate_dataset(
     Returns the training file's path (the validation file sits beside it with
     ``-val.npz``). An existing file is kept unless ``overwrite``.
     """
-    _check_env(env)
+    if env not in ENVS:
+        raise ValueError(f"generate: unknown environment {env!r}; choose one of {list(ENVS)}")
     if episodes < 1:
         raise ValueError(f"generate: episodes must be >= 1, got {episodes}")
     out_dir = pathlib.Path(out_dir).expanduser()
@@ -172,24 +165,18 @@ def generate_dataset(
     tasks = [(env, seed, i) for i in range(total)]
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=total, desc=f"generate {env}", unit="ep", disable=not progress)
-    results = []
+    bar = {"total": total, "desc": f"generate {env}", "unit": "ep", "disable": not progress}
     if workers == 1:  # here: OGBench's oracles draw from numpy's global generator, which comes back as it was
         numpy_state, python_state = np.random.get_state(), random.getstate()
         try:
             _init_worker(env)
-            for task in tasks:
-                results.append(_episode(task))
-                bar.update()
+            results = list(tqdm(map(_episode, tasks), **bar))
         finally:
             np.random.set_state(numpy_state)
             random.setstate(python_state)
     else:
         with mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(env,)) as pool:
-            for result in pool.imap(_episode, tasks):
-                results.append(result)
-                bar.update()
-    bar.close()
+            results = list(tqdm(pool.imap(_episode, tasks), **bar))
     _save_atomic(val_path, _stack(results[episodes:]))
     _save_atomic(train_path, _stack(results[:episodes]))
     return train_path

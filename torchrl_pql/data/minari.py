@@ -1,6 +1,8 @@
 """Minari datasets (the D4RL family among them) through torchrl's ``MinariExperienceReplay``."""
 from __future__ import annotations
 
+import functools
+import operator
 import pathlib
 
 import numpy as np
@@ -21,12 +23,6 @@ def observation_order(observation) -> list[tuple[str, ...]]:
     return [(key, *rest) for key in keys for rest in observation_order(observation[key])]
 
 
-def _leaf(observation, path: tuple[str, ...]):
-    for key in path:
-        observation = observation[key]
-    return np.asarray(observation)
-
-
 def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
     """Reads every episode with Minari itself, in episode-id order: TorchRL's keys
     (observations per key path of :func:`observation_order`) to arrays, and the order."""
@@ -38,7 +34,7 @@ def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
         steps = len(episode.actions)
         values = {}
         for path in order:
-            obs = _leaf(episode.observations, path)
+            obs = np.asarray(functools.reduce(operator.getitem, path, episode.observations))
             if obs.dtype == object or obs.ndim != 2:
                 key = "/".join(("observations",) + path)
                 raise DatasetError(f"{where}: key {key!r} is not a vector per step (shape {obs.shape}, dtype {obs.dtype})")

@@ -235,9 +235,7 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
             self._path = pathlib.Path(dataset_path).expanduser()
         else:
             name = parse_ogbench_name(dataset_id, task)
-            self._path = self.root / f"{name.dataset}.npz"
-            if download:
-                download_ogbench(name, self.root)
+            self._path = download_ogbench(name, self.root) if download else self.root / f"{name.dataset}.npz"
         self.offline = load_ogbench(dataset_id, self._path, task=task)
         super().__init__(  # the storage is the transitions themselves, not a copy
             storage=TensorStorage(self.offline.data), sampler=sampler or RandomSampler(), writer=writer,
