@@ -46,7 +46,10 @@ def test_generation_is_seeded_and_reproducible(tmp_path):
 def test_the_committed_fixtures_are_what_their_procedures_make(tmp_path):
     """Every file of tests/fixtures/data is what helpers.write_fixtures makes now (OGBench's
     procedure, the real environments): the same files, holding the same arrays (HDF5 files as
-    read back, datasets and attributes, not as bytes)."""
+    read back, datasets and attributes, not as bytes). Floats agree to 1e-6 relative: MuJoCo's
+    float64 state differs in its last bits from one CPU to another (3e-11 in cube-single's qvel
+    between an AVX2 and an AVX-512 machine), while MuJoCo 4.2 moved cube-single's observations by
+    up to 0.09 from 4.1's (setup.cfg pins the minor release)."""
     import json
 
     from helpers import write_fixtures
@@ -64,7 +67,9 @@ def test_the_committed_fixtures_are_what_their_procedures_make(tmp_path):
         committed, made = read(FIXTURES / name), read(tmp_path / name)
         assert committed.keys() == made.keys(), name
         for key in committed:
-            assert np.array_equal(committed[key], made[key]), (name, key)
+            a, b = committed[key], made[key]
+            floats = isinstance(a, (float, np.ndarray)) and np.asarray(a).dtype.kind == "f" and np.shape(a) == np.shape(b)
+            assert np.allclose(a, b, rtol=1e-6, atol=1e-9) if floats else np.array_equal(a, b), (name, key)
 
 
 def test_ogbench_loads_with_relabelled_rewards(ogbench_file):
