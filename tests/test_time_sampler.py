@@ -104,6 +104,8 @@ def test_tensordict_interface():
         ({"alpha": -1.0}, "alpha"),
         ({"alpha": 3.0, "beta": 0.0}, "beta"),
         ({"alpha": math.nan}, "alpha"),
+        ({"alpha": True}, "alpha"),  # a bool is an int to Python, not a shape parameter here
+        ({"alpha": 3.0, "beta": False}, "beta"),
         ({"weighting": "bogus"}, "weighting"),
     ],
 )

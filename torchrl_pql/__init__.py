@@ -14,10 +14,12 @@ BetaTimeSampler(alpha=3.0, beta=None, weighting="paper")
     ``sample(shape)`` returns ``(time, weight)``; weighting ``paper``, ``importance`` (Prop. 1)
     or ``none``
 
-JacobianRegularizer(weight=0.015, num_probes=1, estimator="hutchinson", probe="gaussian", penalty="frobenius", time="uniform", batch_fraction=1.0, per_coordinate=True, warmup_steps=0)
-    the penalty; the JVP of Linear/GELU/LayerNorm velocity MLPs (``nn.Sequential`` or torchrl's ``MLP``)
-    is plain autograd ops (``mlp_jvp``, equal to ``torch.func.jvp``, compilable); other networks
-    use ``torch.func.jvp``, with a warning
+JacobianRegularizer(weight=0.015, num_probes=1, estimator="hutchinson", probe="gaussian", penalty="frobenius",
+                    time="uniform", batch_fraction=1.0, per_coordinate=True, warmup_steps=0, target="velocity", time_power=0.0)
+    the penalty (``target="endpoint"``: ``||I + (1 - t) du/da_t||²``; ``time_power`` p: weighted by
+    ``(1 - t)^p``); the JVP of Linear/GELU/LayerNorm velocity MLPs (``nn.Sequential`` or torchrl's
+    ``MLP``) is plain autograd ops (``mlp_jvp``, equal to ``torch.func.jvp``, compilable); other
+    networks use ``torch.func.jvp``, with a warning
 
 make_pql_networks(observation_dim, action_dim, *, hidden_sizes=(512,)*4, activation="gelu", ...)
     ``FlowMatchingPolicy``, ``OneStepPolicy``, 2 LayerNorm critics, FQL's initialisation

@@ -59,8 +59,6 @@ def import_gymnasium_robotics():
     return gymnasium_robotics
 
 
-
-
 def repair_minari_storage(replay, expected: dict) -> TensorDict | None:
     """The transitions of torchrl's ``MinariExperienceReplay`` ``replay``, written from Minari's
     own arrays ``expected`` (TorchRL's keys -> arrays) where its storage differs from them; ``None``

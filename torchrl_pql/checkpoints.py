@@ -152,16 +152,11 @@ def ensure_space(rotation: CheckpointRotation, *, step: int) -> None:
     latest = rotation.latest()
     size = sum(p.stat().st_size for p in pathlib.Path(latest).rglob("*") if p.is_file()) if latest else 0
     needed = int(SPACE_MARGIN * size) + SPACE_SLACK
-    probe = directory if directory.exists() else directory.parent
-    free = shutil.disk_usage(probe).free
+    free = shutil.disk_usage(directory if directory.exists() else directory.parent).free
     if free < needed:
         raise CheckpointWriteError(
-            f"no room for the step-{step} checkpoint in {directory}: {_mib(needed)} needed, {_mib(free)} free; "
-            f"the last good checkpoint is {latest or 'none'} (free space, then --resume)")
-
-
-def _mib(size: int) -> str:
-    return f"{size / 2**20:.1f} MiB"
+            f"no room for the step-{step} checkpoint in {directory}: {needed / 2**20:.1f} MiB needed, "
+            f"{free / 2**20:.1f} MiB free; the last good checkpoint is {latest or 'none'} (free space, then --resume)")
 
 
 def restore_latest(checkpoint: Checkpoint, rotation: CheckpointRotation, log=print) -> pathlib.Path | None:

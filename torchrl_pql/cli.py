@@ -60,24 +60,12 @@ class Parser(argparse.ArgumentParser):
         return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
-def _flag_type(f):
-    kind = str(f.type)
-    for name, cls in (("int", int), ("float", float), ("str", str)):
-        if name in kind:
-            return cls
-    return type(f.default)
-
-
 def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """One flag per config field; unset flags stay absent so presets can fill them."""
-    seen = set()
+    """One flag per config field (argparse refuses a flag twice); unset flags stay absent so presets can fill them."""
     for path, f in leaves():
         if path == "data.dataset":
             continue  # the positional argument
-        flags = ["--" + (f.metadata["flag"] or f.name.replace("_", "-"))]
-        flags += ["--" + alias for alias in f.metadata["aliases"]]
-        assert not seen & set(flags), f"duplicate flag for {path}: {flags}"
-        seen.update(flags)
+        flags = ["--" + (f.metadata["flag"] or f.name.replace("_", "-")), *("--" + alias for alias in f.metadata["aliases"])]
         default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
         shown = " ".join(map(str, default)) if isinstance(default, list) else default
         # unset flags stay absent (SUPPRESS) so that presets fill them; the help shows the config's default
@@ -88,7 +76,8 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
         elif f.default_factory is not dataclasses.MISSING:  # a list: hidden_sizes
             parser.add_argument(*flags, type=int, nargs="+", **kwargs)
         else:
-            parser.add_argument(*flags, type=_flag_type(f), choices=f.metadata["choices"], **kwargs)
+            kind = next((t for t in (int, float, str) if t.__name__ in str(f.type)), type(f.default))  # Optional[int] too
+            parser.add_argument(*flags, type=kind, choices=f.metadata["choices"], **kwargs)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -308,31 +308,15 @@ def _kwargs(section) -> dict:
     return dict(OmegaConf.to_container(section) if OmegaConf.is_config(section) else section or {})
 
 
-def make_pql_loss(
-    *,
-    variant: str = "pql",
-    gamma: float = 0.99,
-    flow_policy=None,
-    actor_network=None,
-    qvalue_network=None,
-    time_sampler=None,
-    jacobian_regularizer=None,
-    **kwargs,
-) -> PQLLoss:
+def make_pql_loss(*, variant: str = "pql", gamma: float = 0.99, flow_policy=None, actor_network=None, qvalue_network=None,
+                  time_sampler=None, jacobian_regularizer=None, **kwargs) -> PQLLoss:
     """Builds a PQLLoss variant and its TD(0) value estimator with discount ``gamma``.
 
     The Hydra target of :class:`PQLLossConfig`; ``time_sampler`` and
     ``jacobian_regularizer`` are their configs (dataclass, dict or DictConfig).
     """
-    loss = PQLLoss.from_variant(
-        variant,
-        flow_policy,
-        actor_network,
-        qvalue_network,
-        time_sampler=_kwargs(time_sampler),
-        jacobian_regularizer=_kwargs(jacobian_regularizer),
-        **kwargs,
-    )
+    loss = PQLLoss.from_variant(variant, flow_policy, actor_network, qvalue_network, time_sampler=_kwargs(time_sampler),
+                                jacobian_regularizer=_kwargs(jacobian_regularizer), **kwargs)
     loss.make_value_estimator(gamma=gamma)
     return loss
 

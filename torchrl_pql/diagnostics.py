@@ -57,8 +57,7 @@ def flow_diagnostics(loss: PQLLoss, observation: torch.Tensor, action: torch.Ten
             u = model.velocity(observation, a_t, torch.full((action.shape[0], 1), t))
             norms.append(_squared_jacobian_norm(u, a_t).mean().item())
             fit.append((u - (action - noise)).pow(2).mean().item())
-        result["jacobian_norm_sq"] = norms
-        result["flow_loss"] = fit
+        result.update(jacobian_norm_sq=norms, flow_loss=fit)
 
         x0 = noise.clone().requires_grad_(True)
         x, velocities = x0, []

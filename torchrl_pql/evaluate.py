@@ -141,7 +141,8 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
     ``eval/success`` (OGBench, %) or ``eval/normalized_score`` (D4RL reference
     returns), see :func:`scores`.
     """
-    _, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
+    env, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
+    env.close()
     return Evaluator(
         lambda: make_torchrl_env(dataset, seed=seed, wrappers=[functools.partial(EpisodeEnd, callback=on_episode_end)] if on_episode_end else ())[0],
         policy_factory=lambda env: EvalPolicy(actor_network, seed=seed),

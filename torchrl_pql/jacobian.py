@@ -5,9 +5,9 @@ import math
 from collections.abc import Callable
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 from torch.func import jvp, vmap
+from torch.nn.modules import module as module_state
 
 ESTIMATORS = ("hutchinson", "exact")
 PROBES = ("gaussian", "rademacher")
@@ -139,12 +139,6 @@ class JacobianRegularizer(nn.Module):
         # saved, since it follows from the step (set_progress), so old checkpoints still load
         self.register_buffer("schedule", torch.ones(()), persistent=False)
 
-    def _probes(self, x: torch.Tensor) -> torch.Tensor:
-        shape = (self.num_probes, *x.shape)
-        if self.probe == "gaussian":
-            return torch.randn(shape, device=x.device, dtype=x.dtype)
-        return torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1)
-
     @property
     def needs_time(self) -> bool:
         """Whether the penalty depends on the flow time ``t`` (``target="endpoint"`` or ``time_power``)."""
@@ -182,8 +176,10 @@ class JacobianRegularizer(nn.Module):
         if self.estimator == "exact":
             eye = torch.eye(x.shape[-1], device=x.device, dtype=x.dtype)
             tangents = eye.unsqueeze(1).expand(-1, *x.shape)  # [d, B, d]: e_k per row
-        else:
-            tangents = self._probes(x)
+        else:  # Gaussian or Rademacher probes
+            shape = (self.num_probes, *x.shape)
+            tangents = (torch.randn(shape, device=x.device, dtype=x.dtype) if self.probe == "gaussian"
+                        else torch.randint(0, 2, shape, device=x.device).to(x.dtype).mul_(2).sub_(1))
         fast = getattr(fn, "jvp", None)
         result = fast(x, tangents) if fast is not None else None
         value, jz = result if result is not None else _func_jvp(fn, x, tangents)
@@ -201,9 +197,8 @@ class JacobianRegularizer(nn.Module):
             penalty = torch.einsum("kbk->b", jz).square()
         else:
             quad = (tangents * jz).sum(-1)  # [P, B]: z^T J z, each unbiased for tr J
-            total = quad.sum(0)
             pairs = self.num_probes * (self.num_probes - 1)
-            penalty = (total.square() - quad.square().sum(0)) / pairs
+            penalty = (quad.sum(0).square() - quad.square().sum(0)) / pairs
         if self.time_power:
             penalty = penalty * remaining.pow(self.time_power)
         return value, penalty
@@ -265,14 +260,8 @@ def _func_jvp(fn, x: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor
 def has_hooks(module: nn.Module) -> bool:
     """Whether calling ``module`` runs anything besides its ``forward``: forward hooks or
     pre-hooks on it, or global module hooks (pruning and old-style weight norm use pre-hooks)."""
-    from torch.nn.modules import module as module_state
-
-    return bool(
-        module._forward_hooks
-        or module._forward_pre_hooks
-        or module_state._global_forward_hooks
-        or module_state._global_forward_pre_hooks
-    )
+    return bool(module._forward_hooks or module._forward_pre_hooks
+                or module_state._global_forward_hooks or module_state._global_forward_pre_hooks)
 
 
 def supports_mlp_jvp(network: nn.Module) -> bool:
@@ -326,9 +315,7 @@ def mlp_jvp(
     hidden, tangent = inputs, tangents
     for index, layer in enumerate(network):
         if isinstance(layer, nn.Linear):
-            weight = layer.weight[:, columns] if index == 0 else layer.weight
-            tangent = tangent @ weight.T
-            hidden = F.linear(hidden, layer.weight, layer.bias)
+            tangent = tangent @ (layer.weight[:, columns] if index == 0 else layer.weight).T
         elif isinstance(layer, nn.LayerNorm):
             centred = hidden - hidden.mean(-1, keepdim=True)
             inv_std = torch.rsqrt(centred.square().mean(-1, keepdim=True) + layer.eps)
@@ -337,12 +324,9 @@ def mlp_jvp(
             tangent = (tangent - normed * (normed * tangent).mean(-1, keepdim=True)) * inv_std
             if layer.weight is not None:
                 tangent = tangent * layer.weight
-            hidden = layer(hidden)
-        else:
-            if tangent.shape[0] == 1:
-                tangent = torch.ops.aten.gelu_backward(tangent[0], hidden, approximate=layer.approximate).unsqueeze(0)
-            else:  # gelu_backward does not broadcast on CPU: one GELU' for all tangents
-                slope = torch.ops.aten.gelu_backward(torch.ones_like(hidden), hidden, approximate=layer.approximate)
-                tangent = tangent * slope
-            hidden = layer(hidden)
+        elif tangent.shape[0] == 1:
+            tangent = torch.ops.aten.gelu_backward(tangent[0], hidden, approximate=layer.approximate).unsqueeze(0)
+        else:  # gelu_backward does not broadcast on CPU: one GELU' for all tangents
+            tangent = tangent * torch.ops.aten.gelu_backward(torch.ones_like(hidden), hidden, approximate=layer.approximate)
+        hidden = layer(hidden)  # each branch above reads the layer's input
     return hidden, tangent

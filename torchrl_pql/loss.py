@@ -319,7 +319,6 @@ def _slow_jvp(reason: str) -> None:
     out of ``torch.compile``."""
     warnings.warn(f"PQLLoss: {reason}, so the Jacobian penalty uses torch.func.jvp (slower, not compiled; its gradient "
                   "through a layer_norm is wrong in torch 2.13)", RuntimeWarning)
-    return None
 
 
 class MissingKeyError(KeyError):

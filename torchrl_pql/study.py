@@ -97,26 +97,26 @@ def _matrix(table: dict, spec: str, tasks: list[str], key=lambda row, i: row["fi
 
 @contextlib.contextmanager
 def _numpy_seeded(seed: int):
-    """numpy's global generator seeded, and put back after. rliable 1.2's StratifiedBootstrap draws its
-    resamples with ``np.random.choice`` (``update_indices``), not from the ``random_state`` it is handed,
-    so without this the intervals change from one call to the next."""
+    """numpy's global generator seeded, and put back after; yields a ``RandomState`` of the same seed for
+    rliable's ``random_state``. rliable 1.2's StratifiedBootstrap draws its resamples with
+    ``np.random.choice`` (``update_indices``), not from the ``random_state`` it is handed, so without
+    this the intervals change from one call to the next."""
+    import warnings
+
     state = np.random.get_state()
     np.random.seed(seed)
     try:
-        yield
+        with warnings.catch_warnings():  # rliable 1.2 hands arch a RandomState, which arch 7 deprecates; same draws
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            yield np.random.RandomState(seed)
     finally:
         np.random.set_state(state)
 
 
 def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
     """The per-task table plus rliable's across-task IQM, mean, performance profile and IQM curves."""
-    import warnings
-
     from rliable import library as rly
     from rliable import metrics
-
-    # rliable 1.2 hands arch a RandomState, which arch 7 deprecates; the draws are the same
-    warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
 
     tasks = sorted(table)
     specs = list(dict.fromkeys(spec for t in tasks for spec in table[t]))
@@ -136,8 +136,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
     for spec, (matrix, seeds) in finals.items():
         # each method's own draws (rliable also draws from numpy's global generator: see _numpy_seeded),
         # so that a method added to the table leaves the others' intervals as they were
-        with _numpy_seeded(seed):
-            rng = np.random.RandomState(seed)
+        with _numpy_seeded(seed) as rng:
             points, intervals = rly.get_interval_estimates({spec: matrix}, iqm_mean, reps=reps, random_state=rng)
             profiles, profile_cis = rly.create_performance_profile({spec: matrix}, taus, reps=reps)
             across[spec] = {
@@ -159,8 +158,8 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
         for spec, row in table[task].items():
             if len(row["final"]) > 1:
                 matrix = {spec: np.array(row["final"])[:, None] / 100.0}
-                with _numpy_seeded(seed):
-                    p, ci = rly.get_interval_estimates(matrix, iqm, reps=reps, random_state=np.random.RandomState(seed))
+                with _numpy_seeded(seed) as rng:
+                    p, ci = rly.get_interval_estimates(matrix, iqm, reps=reps, random_state=rng)
                 per_task[task][spec].update(iqm=100 * p[spec][0], iqm_ci=(100 * ci[spec][:, 0]).tolist())
     return {"tasks": tasks, "methods": specs, "per_task": per_task, "across_tasks": across,
             "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}

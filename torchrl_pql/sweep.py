@@ -31,7 +31,7 @@ import time
 
 import submitit
 
-from torchrl_pql.config import leaves
+from torchrl_pql.config import PQLConfig, apply, leaves, to_dict
 from torchrl_pql.rundir import slug
 
 CLUSTERS = ("local", "slurm", "debug")
@@ -146,7 +146,6 @@ class Sweep:
 def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
     writes its compact result; a run whose result exists is not touched."""
-    from torchrl_pql.config import to_dict
     from torchrl_pql.trainer import configure_and_load, evaluate_run, train
 
     result_file = sweep.result_file(run)
@@ -191,7 +190,6 @@ class SweepJob(submitit.helpers.Checkpointable):
     it with the same runs, which then skip what finished and resume what did not."""
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
-        from torchrl_pql.config import PQLConfig, apply
         from torchrl_pql.trainer import flushed_denormals
 
         # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
@@ -216,20 +214,16 @@ def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: i
     if not todo:
         return []
     executor = submitit.AutoExecutor(folder=sweep.sweep_dir / "submitit" / "%j", cluster=cluster)
-    params = {"name": "torchrl-pql", "timeout_min": time_limit_min}
+    params, shares = {"name": "torchrl-pql", "timeout_min": time_limit_min}, [todo]  # debug: one job, every run
     if cluster == "slurm":
         params.update(slurm_array_parallelism=array_parallelism, gpus_per_node=gpus_per_job, tasks_per_node=1,
                       cpus_per_task=cpus_per_job or 2, **({"slurm_partition": partition} if partition else {}),
                       **({"slurm_additional_parameters": slurm_options} if slurm_options else {}))
-    elif cluster == "local":
-        params.update(gpus_per_node=gpus_per_job)
-    executor.update_parameters(**params)
-    if cluster == "slurm":
         shares = [[run] for run in todo]
     elif cluster == "local":
+        params.update(gpus_per_node=gpus_per_job)
         shares = [todo[i::parallel] for i in range(min(parallel, len(todo)))]
-    else:  # debug
-        shares = [todo]
+    executor.update_parameters(**params)
     with _sigint_inheritable(cluster == "local"):
         return executor.map_array(SweepJob(), shares, [sweep] * len(shares))
 

@@ -65,7 +65,7 @@ class BetaTimeSampler(TensorDictModuleBase):
         super().__init__()
         beta = alpha if beta is None else beta
         for name, value in (("alpha", alpha), ("beta", beta)):
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
                 raise ValueError(f"BetaTimeSampler: {name} must be a finite number > 0, got {value!r}")
         if weighting not in WEIGHTINGS:
             raise ValueError(f"BetaTimeSampler: weighting must be one of {WEIGHTINGS}, got {weighting!r}")

@@ -20,6 +20,7 @@ import warnings
 
 import numpy as np
 import torch
+from hydra.utils import instantiate
 from torchrl.checkpoint import Checkpoint
 from torchrl.objectives import SoftUpdate
 from torchrl.objectives.utils import TargetNetUpdater
@@ -33,13 +34,14 @@ from torchrl_pql.checkpoints import (
     restore_latest,
     verify,
 )
-from torchrl_pql.config import PQLConfig, to_dict, validate
-from torchrl_pql.data import OfflineDataset
-from torchrl_pql.evaluate import make_evaluator, make_torchrl_env, start_as_the_evaluator
+from torchrl_pql.config import PQLConfig, apply, from_dict, to_dict, validate
+from torchrl_pql.data import OfflineDataset, hub_name
+from torchrl_pql.evaluate import EvalPolicy, evaluate, make_evaluator, make_torchrl_env, start_as_the_evaluator
 from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper, VideoHook
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
+from torchrl_pql.presets import task_preset
 from torchrl_pql.rundir import RunExists, check_resume, hold
 from torchrl_pql.update import NonFiniteError, Update, make_update
 
@@ -75,8 +77,6 @@ def build_loss(cfg: PQLConfig, dataset: OfflineDataset) -> PQLLoss:
         device=cfg.trainer.device,
         **dataclasses.asdict(cfg.networks),
     )
-    from hydra.utils import instantiate
-
     # the loss config's own target (config.make_pql_loss), as a Hydra application builds it
     return instantiate(cfg.loss, flow_policy=flow, actor_network=actor, qvalue_network=critics)
 
@@ -211,7 +211,7 @@ def _run_dir(cfg: PQLConfig) -> pathlib.Path:
     return pathlib.Path(cfg.trainer.run_dir)
 
 
-def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> OfflineToOnlineTrainer:
+def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> PQLTrainer:
     """A torchrl ``OfflineToOnlineTrainer`` around PQLLoss, with PQL's hooks, for
     ``cfg.trainer.steps`` offline steps, then ``cfg.trainer.online_steps`` online ones.
 
@@ -225,19 +225,6 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> Offli
     loss = build_loss(cfg, dataset)
     optimizer = build_optimizer(cfg, loss)
     logger = make_logger(cfg, run_dir)
-    with warnings.catch_warnings():
-        # torchrl 0.15 announces its default optimizer hook will become an OptimizationStepper
-        # (which we use: UpdateStepper) and calls SAC-based trainers experimental.
-        warnings.filterwarnings("ignore", "(The 'optimizer' hook stage|OptimizerHook will be replaced)", FutureWarning)
-        warnings.filterwarnings("ignore", "SACTrainer is an experimental", UserWarning)
-        return _build_trainer(cfg, dataset, loss, optimizer, logger, _rotation(cfg, run_dir), log)
-
-
-def _rotation(cfg: PQLConfig, run_dir: pathlib.Path) -> BestCheckpointRotation:
-    return BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
-
-
-def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLTrainer:
     online = cfg.trainer.online_steps
     if online:
         make_torchrl_env(dataset)[0].close()  # fail now, not after the offline phase, if there is no environment
@@ -254,36 +241,44 @@ def _build_trainer(cfg, dataset, loss, optimizer, logger, rotation, log) -> PQLT
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
     # The checkpoint's "replay_buffer" is the online transitions only (MixedReplayBuffer.state_dict).
-    return PQLTrainer(
-        update=update,
-        train_log=train_log,
-        evaluation=evaluation,
-        video=VideoHook(dataset, pathlib.Path(cfg.trainer.run_dir) / "videos", every_steps=cfg.eval.video_interval,
-                        episodes=cfg.eval.video_episodes, size=cfg.eval.video_size, seed=cfg.trainer.seed,
-                        log=log) if cfg.eval.video_interval else None,
-        compile_warm_up=cfg.trainer.compile,
-        log=log,
-        loss_module=loss,
-        optimizer=optimizer,
-        replay_buffer=make_replay_buffer(dataset, online_capacity=online, balanced=cfg.data.balanced_sampling,
-                                         device=cfg.trainer.device),
-        target_net_updater=target_updater,
-        offline_steps=cfg.trainer.steps,
-        collector=collector_factory(dataset, loss.actor_network, device=cfg.trainer.device) if online else None,
-        total_frames=online,
-        anneal_frames=cfg.data.anneal_steps,  # 0 keeps the balanced fraction; uniform sampling has none
-        enable_logging=False,  # as FQLTrainer: TrainLog logs
-        batch_size=cfg.data.batch_size,
-        clip_grad_norm=False,
-        clip_norm=None,
-        progress_bar=False,  # torchrl's counts collected frames; TrainLog shows steps
-        save_trainer_interval=cfg.trainer.checkpoint_interval,
-        log_interval=cfg.logger.interval,
-        logger=logger,
-        checkpoint=VerifiedCheckpoint(),
-        checkpoint_rotation=rotation,
-        auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
-    )
+    with warnings.catch_warnings():
+        # torchrl 0.15 announces its default optimizer hook will become an OptimizationStepper
+        # (which we use: UpdateStepper) and calls SAC-based trainers experimental.
+        warnings.filterwarnings("ignore", "(The 'optimizer' hook stage|OptimizerHook will be replaced)", FutureWarning)
+        warnings.filterwarnings("ignore", "SACTrainer is an experimental", UserWarning)
+        return PQLTrainer(
+            update=update,
+            train_log=train_log,
+            evaluation=evaluation,
+            video=VideoHook(dataset, run_dir / "videos", every_steps=cfg.eval.video_interval, episodes=cfg.eval.video_episodes,
+                            size=cfg.eval.video_size, seed=cfg.trainer.seed, log=log) if cfg.eval.video_interval else None,
+            compile_warm_up=cfg.trainer.compile,
+            log=log,
+            loss_module=loss,
+            optimizer=optimizer,
+            replay_buffer=make_replay_buffer(dataset, online_capacity=online, balanced=cfg.data.balanced_sampling,
+                                             device=cfg.trainer.device),
+            target_net_updater=target_updater,
+            offline_steps=cfg.trainer.steps,
+            collector=collector_factory(dataset, loss.actor_network, device=cfg.trainer.device) if online else None,
+            total_frames=online,
+            anneal_frames=cfg.data.anneal_steps,  # 0 keeps the balanced fraction; uniform sampling has none
+            enable_logging=False,  # as FQLTrainer: TrainLog logs
+            batch_size=cfg.data.batch_size,
+            clip_grad_norm=False,
+            clip_norm=None,
+            progress_bar=False,  # torchrl's counts collected frames; TrainLog shows steps
+            save_trainer_interval=cfg.trainer.checkpoint_interval,
+            log_interval=cfg.logger.interval,
+            logger=logger,
+            checkpoint=VerifiedCheckpoint(),
+            checkpoint_rotation=_rotation(cfg, run_dir),
+            auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
+        )
+
+
+def _rotation(cfg: PQLConfig, run_dir: pathlib.Path) -> BestCheckpointRotation:
+    return BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
 
 
 def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:
@@ -375,10 +370,6 @@ def configure(dataset: str, overrides=(), values: dict | None = None, *, preset:
     (``torchrl_pql.presets``, unless ``preset=False``), ``values`` (dotted keys) and
     ``overrides`` (``"key=value"`` strings), so what the caller names wins.
     """
-    from torchrl_pql.config import apply
-    from torchrl_pql.data import hub_name
-    from torchrl_pql.presets import task_preset
-
     if ":" not in dataset and pathlib.Path(dataset).expanduser().is_file():  # kept absolute: config.json reads from anywhere
         dataset = str(pathlib.Path(dataset).expanduser().resolve())
     return apply(PQLConfig(), task_preset(hub_name(dataset)) if preset else {}, dict(values or {}), list(overrides),
@@ -406,8 +397,6 @@ def configure_and_load(dataset: str, overrides=(), values: dict | None = None, *
 def load_run(run_dir, *, best: bool = False, data_dir=None) -> tuple[PQLConfig, OfflineDataset, PQLLoss, pathlib.Path]:
     """A run directory's config, dataset and loss with its newest readable (or best-evaluated)
     checkpoint loaded, and that checkpoint's path."""
-    from torchrl_pql.config import from_dict
-
     run_dir = pathlib.Path(run_dir)
     if not (run_dir / "config.json").is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
@@ -445,8 +434,6 @@ def load_policy(run_dir, *, best: bool = False, seed: int = 0, data_dir=None, re
         >>> episode = env.rollout(1000, policy)                                # doctest: +SKIP
         >>> episode["next", "success"][-1]                                      # doctest: +SKIP
     """
-    from torchrl_pql.evaluate import EvalPolicy
-
     _, dataset, loss, _ = load_run(run_dir, best=best, data_dir=data_dir)
     policy = EvalPolicy(loss.actor_network, seed=seed).eval()
     if not return_env:
@@ -462,8 +449,6 @@ def evaluate_run(run_dir, *, episodes: int = 50, seed: int = 12345, best: bool =
     dataset's environment (no scores with ``episodes=0``); returns the checkpoint's name and step
     with the scores. With ``video_dir``, ``video_episodes`` more episodes are rendered into it
     (:func:`torchrl_pql.video.record`), listed under ``"videos"``."""
-    from torchrl_pql.evaluate import evaluate
-
     if video_dir is not None:
         from torchrl_pql.video import check_video, record
 

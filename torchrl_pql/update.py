@@ -41,8 +41,7 @@ class Update:
         self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
         self._forward = torch.compile(loss, mode=mode) if compile and scope == "loss" else loss
         self.keys = [key for key in loss.out_keys if key.startswith("loss")]
-        params = [p for group in optimizer.param_groups for p in group["params"]]
-        device = params[0].device
+        device = next(p for group in optimizer.param_groups for p in group["params"]).device
         self.fused = all(group.get("fused") for group in optimizer.param_groups)
         self.step = torch.zeros((), dtype=torch.int64, device=device)
         self.first_bad_step = torch.zeros((), dtype=torch.int64, device=device)
@@ -53,7 +52,6 @@ class Update:
             # found_inf is 1: the optimizer reads this attribute at each step, as GradScaler sets it.
             optimizer.found_inf = torch.zeros((), device=device)
         self.compiled, self.cudagraphs, self.warmup = compile, cudagraphs, warmup
-        self._eager = self._update
         function = self._update
         if compile and scope == "update":
             function = torch.compile(function, mode=mode)
@@ -82,9 +80,8 @@ class Update:
         if self.fused:
             self.optimizer.found_inf.copy_(bad.float())
             self.optimizer.step()
-        else:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
-            if not bad:
-                self.optimizer.step()
+        elif not bad:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
+            self.optimizer.step()
         self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
         self.step.add_(1)
         first = new_bad & (self.first_bad_step == 0)
@@ -134,7 +131,7 @@ class Update:
             except torch._dynamo.exc.BackendCompilerFailed as err:
                 cause = getattr(err, "inner_exception", None) or err
                 reason = f"{type(cause).__name__}: {(str(cause).splitlines() or [''])[0][:200]}"
-                self._function, self._forward = self._eager, self.loss
+                self._function, self._forward = self._update, self.loss
                 self.compiled, self.cudagraphs = False, False
             finally:
                 with torch.no_grad():

@@ -35,6 +35,8 @@ from __future__ import annotations
 import os
 import pathlib
 
+from torchrl.data.datasets import load_dataset as torchrl_load_dataset, register_dataset
+
 from torchrl_pql.data.common import ACTION_CLIP, DATA_DIR_ENV, DatasetError, OfflineDataset, default_data_dir
 from torchrl_pql.data.d4rl import load_d4rl
 from torchrl_pql.data.minari import load_minari
@@ -42,8 +44,6 @@ from torchrl_pql.data.ogbench import OGBENCH_DATASETS, OGBenchExperienceReplay
 
 
 def _ogbench(name: str, *, root: pathlib.Path, download: bool, task: int | None = None) -> OfflineDataset:
-    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
-
     return torchrl_load_dataset(f"ogbench:{name}", root=root, task=task, download=download).offline
 
 
@@ -51,21 +51,14 @@ def _ogbench(name: str, *, root: pathlib.Path, download: bool, task: int | None 
 HUBS = {"ogbench": _ogbench, "minari": load_minari, "d4rl": load_d4rl}
 
 
-def load_dataset(
-    spec: str,
-    *,
-    data_dir: str | os.PathLike | None = None,
-    task: int | None = None,
-    download: bool = True,
-) -> OfflineDataset:
+def load_dataset(spec: str, *, data_dir: str | os.PathLike | None = None, task: int | None = None,
+                 download: bool = True) -> OfflineDataset:
     """Loads the dataset a user typed (see the module docstring): ``<prefix>:<name>`` by the
     prefix's loader in :data:`HUBS` (``ogbench:`` through torchrl's dataset registry,
     :class:`OGBenchExperienceReplay`; ``minari:`` torchrl's ``MinariExperienceReplay``, repaired,
     see :func:`~torchrl_pql.data.minari.load_minari`; ``d4rl:`` torchrl's ``D4RLExperienceReplay``,
     see :func:`~torchrl_pql.data.d4rl.load_d4rl`), under ``<data_dir>/<prefix>``; a ``.npz`` path
     by the ``ogbench`` entry as ``dataset_path``. ``task`` is OGBench's evaluation task."""
-    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
-
     data_dir = default_data_dir() if data_dir is None else pathlib.Path(data_dir).expanduser()
     prefix, colon, name = spec.partition(":")
     if colon and prefix in HUBS:
@@ -94,8 +87,6 @@ def hub_name(spec: str) -> str:
 
 def register() -> None:
     """Registers the ``ogbench`` prefix with torchrl's dataset registry (idempotent)."""
-    from torchrl.data.datasets import register_dataset
-
     register_dataset("ogbench", OGBenchExperienceReplay, replace=True)
 
 

@@ -3,9 +3,11 @@ FQL reads them (``d4rl.qlearning_dataset``)."""
 from __future__ import annotations
 
 import functools
+import http.client
 import pathlib
 import re
 import warnings
+
 import numpy as np
 from tensordict import TensorDict
 
@@ -99,8 +101,6 @@ def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> Offlin
     friction, Hopper's reward on the unhealthy step). Scores are normalized by D4RL's
     references (:data:`D4RL_REF_SCORES`).
     """
-    import http.client
-
     from torchrl.data.datasets.d4rl_infos import D4RL_DATASETS
 
     env_name = parse_d4rl_name(name)

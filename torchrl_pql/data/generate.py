@@ -14,7 +14,7 @@ scripted plan oracles:
 - per step: observation, action, terminal (episode end), ``prev_qpos``,
   ``prev_qvel`` and ``prev_button_states`` (scene, puzzle);
 - scene only: an episode whose block leaves the table region is redone;
-- ``N`` training and ``N // 10`` validation episodes, saved with
+- ``N`` training and ``max(N // 10, 1)`` validation episodes, saved with
   ``np.savez_compressed`` (float32; terminals bool; button states int64).
 
 Each episode is seeded from ``(seed, episode index)`` alone, so a file depends
@@ -144,7 +144,7 @@ def generate_dataset(
     progress: bool = True,
     overwrite: bool = False,
 ) -> pathlib.Path:
-    """Generates ``episodes`` training and ``episodes // 10`` validation episodes.
+    """Generates ``episodes`` training and ``max(episodes // 10, 1)`` validation episodes.
 
     Returns the training file's path (the validation file sits beside it with
     ``-val.npz``). An existing file is kept unless ``overwrite``.

@@ -6,6 +6,7 @@ import operator
 import pathlib
 
 import numpy as np
+from torchrl.data.datasets import load_dataset as torchrl_load_dataset
 
 from torchrl_pql._compat import import_gymnasium_robotics, quiet_hub_retries, repair_minari_storage
 from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, to_unit_actions, transitions, validate_transitions
@@ -52,12 +53,9 @@ def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
     return {k: np.concatenate(v) for k, v in parts.items()}, order
 
 
-def _make_minari_env(dataset):
-    def make_env(**kwargs):
-        import_gymnasium_robotics()
-        return dataset.recover_environment(**kwargs)
-
-    return make_env
+def _recover_minari_env(dataset, **kwargs):
+    import_gymnasium_robotics()
+    return dataset.recover_environment(**kwargs)
 
 
 def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
@@ -69,7 +67,6 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     TorchRL as nested keys and flattened here (:func:`observation_order`).
     """
     import minari
-    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
 
     where = f"minari:{dataset_id}"
     local = dataset_id in minari.list_local_datasets()
@@ -110,18 +107,16 @@ def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -
     )
     # D4RL datasets carry reference returns in their metadata (minari.get_normalized_score).
     metadata = dataset.storage.metadata
-    ref = None
-    if metadata.get("ref_min_score") is not None and metadata.get("ref_max_score") is not None:
-        ref = (float(metadata["ref_min_score"]), float(metadata["ref_max_score"]))
+    ref = [metadata.get(f"ref_{bound}_score") for bound in ("min", "max")]
     return OfflineDataset(
         name=where,
         source=str(pathlib.Path(replay.data_path_root)),
         data=data,
-        make_env=_make_minari_env(dataset),
+        make_env=functools.partial(_recover_minari_env, dataset),
         action_low=low,
         action_high=high,
         hub="minari",
         clipped_actions=clipped,
-        ref_scores=ref,
+        ref_scores=None if any(r is None for r in ref) else (float(ref[0]), float(ref[1])),
         observation_keys=None if order == [()] else tuple(order),
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import http.client
 import pathlib
 import re
 import zipfile
@@ -98,8 +99,6 @@ def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
     missing; a present training file is used even if its ``-val.npz`` cannot be fetched.
     A failed download is one line naming the file, where it would be saved and, for the
     manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
-    import http.client
-
     import ogbench
     from ogbench.utils import DATASET_URL
 
@@ -175,15 +174,14 @@ def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> O
     import ogbench
 
     parsed = parse_ogbench_name(name, task)
-    env = ogbench.make_env_and_datasets(parsed.singletask, env_only=True)
-    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
-    data, clipped = _ogbench_split(path, parsed, env, low, high)
-    val_path = validation_path(path)
-    validation, note = None, f"none: {val_path} is missing, training without validation data"
-    if val_path.exists():
-        validation, _ = _ogbench_split(val_path, parsed, env, low, high)
-        note = f"{validation.shape[0]:,} transitions ({val_path})"
-    env.close()
+    with ogbench.make_env_and_datasets(parsed.singletask, env_only=True) as env:  # closed also when a file is bad
+        low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+        data, clipped = _ogbench_split(path, parsed, env, low, high)
+        val_path = validation_path(path)
+        validation, note = None, f"none: {val_path} is missing, training without validation data"
+        if val_path.exists():
+            validation, _ = _ogbench_split(val_path, parsed, env, low, high)
+            note = f"{validation.shape[0]:,} transitions ({val_path})"
     return OfflineDataset(
         name=f"ogbench:{parsed.singletask}",
         source=str(path),
@@ -207,7 +205,7 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
         >>> buffer.sample()["action"].shape  # doctest: +SKIP
         torch.Size([256, 5])
 
-    Transitions have the layout of this module's docstring (rewards relabelled by
+    Transitions have the layout of ``torchrl_pql.data``'s docstring (rewards relabelled by
     OGBench for the task, actions in [-1, 1]); ``offline`` is the
     :class:`OfflineDataset` with the evaluation environment.
 
