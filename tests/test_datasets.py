@@ -68,7 +68,7 @@ def test_the_committed_fixtures_are_what_their_procedures_make(tmp_path):
         assert committed.keys() == made.keys(), name
         for key in committed:
             a, b = committed[key], made[key]
-            floats = isinstance(a, (float, np.ndarray)) and np.asarray(a).dtype.kind == "f" and np.shape(a) == np.shape(b)
+            floats = isinstance(a, (float, np.floating, np.ndarray)) and np.asarray(a).dtype.kind == "f" and np.shape(a) == np.shape(b)
             assert np.allclose(a, b, rtol=1e-6, atol=1e-9) if floats else np.array_equal(a, b), (name, key)
 
 

@@ -225,6 +225,7 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> PQLTr
     loss = build_loss(cfg, dataset)
     optimizer = build_optimizer(cfg, loss)
     logger = make_logger(cfg, run_dir)
+    rotation = _rotation(cfg, run_dir)  # a bad keep_last is named before any environment is built
     online = cfg.trainer.online_steps
     if online:
         make_torchrl_env(dataset)[0].close()  # fail now, not after the offline phase, if there is no environment
@@ -272,7 +273,7 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> PQLTr
             log_interval=cfg.logger.interval,
             logger=logger,
             checkpoint=VerifiedCheckpoint(),
-            checkpoint_rotation=_rotation(cfg, run_dir),
+            checkpoint_rotation=rotation,
             auto_log_optim_steps=False,  # it would keep every step's losses in memory; TrainLog logs
         )
 
@@ -379,7 +380,7 @@ def configure(dataset: str, overrides=(), values: dict | None = None, *, preset:
 def load_data(cfg: PQLConfig, data_dir=None) -> OfflineDataset:
     """``cfg``'s dataset, from ``data_dir`` or else ``cfg.data.data_dir`` or else the default cache; where
     ``cfg.data.data_dir`` is set, it becomes that directory's absolute path."""
-    from torchrl_pql.data import default_data_dir, load_dataset
+    from torchrl_pql.data import default_data_dir, load_dataset  # here: tests patch torchrl_pql.data.load_dataset
 
     resolved = pathlib.Path(data_dir or cfg.data.data_dir or default_data_dir()).expanduser()
     if cfg.data.data_dir:
