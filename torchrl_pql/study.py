@@ -243,7 +243,7 @@ def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
     axes[1].set_ylabel("fraction of runs > τ")
     axes[1].legend(fontsize=7)
     axes[2].set_xlabel("gradient steps")
-    axes[2].xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else f"{x / 1000:g}k")  # not 175000200000
+    axes[2].xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else f"{x / 1000:g}k")  # 25k ... 200k: whole step numbers ran together
     axes[2].set_ylabel("IQM success (%)")
     fig.suptitle(title or ", ".join(result["tasks"]), fontsize=9)
     return save_figure(fig, path, 120)
