@@ -1,6 +1,7 @@
 """Fixtures; helpers live in tests/helpers.py."""
 import os
 import pathlib
+import types
 
 import pytest
 import submitit  # noqa: F401  (see below)
@@ -65,7 +66,8 @@ def no_network(process_state_does_not_leak, monkeypatch):  # the state check out
     monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
     monkeypatch.setattr(socket, "create_connection", create_connection)
     monkeypatch.setattr(socket.socket, "connect", connect)
-    monkeypatch.setattr(hf_http.time, "sleep", lambda seconds: None)
+    # its own ``time`` only: ``hf_http.time`` is the time module, whose ``sleep`` every poll loop uses
+    monkeypatch.setattr(hf_http, "time", types.SimpleNamespace(sleep=lambda seconds: None))
 
 
 # torch.compile's caches go to the checkout's pytest cache, not the user's global inductor cache
