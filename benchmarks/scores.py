@@ -26,7 +26,8 @@ import sys
 from machine import hardware
 from torchrl_pql import study
 from torchrl_pql.data import default_data_dir
-from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job
+from torchrl_pql.hooks import Interrupted
+from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job, wait
 
 DEFAULT_DATASET = "ogbench:cube-single-play-singletask-task2-v0"
 PROFILES = {
@@ -94,8 +95,11 @@ def main():
         jobs = submit(runs, sweep, cluster=args.cluster, parallel=args.parallel, partition=args.partition,
                       gpus_per_job=args.gpus_per_job, cpus_per_job=args.cpus_per_job, time_limit_min=args.time_limit)
         print(f"{len(runs)} runs, {len(jobs)} {args.cluster} job(s); logs in {sweep.sweep_dir / 'submitit'}", flush=True)
-        for job in jobs:
-            job.result()
+        try:
+            wait(jobs)
+        except Interrupted as err:  # the local runs have stopped, each with a checkpoint
+            print(f"scores.py: interrupted: {err}", file=sys.stderr)
+            sys.exit(130)
     if args.collect:  # every finished run of the profile (of the --datasets, if given) of the --variants given
         groups = None if args.datasets is None else {Run(d, "", 0).group for d in args.datasets}
         table = {task: {spec: row for spec, row in rows.items() if spec in args.variants}

@@ -231,3 +231,28 @@ def test_a_pql_trainer_without_a_rotation_is_made(tmp_path):
     assert PQLTrainer(**kwargs).checkpoint_metadata is None  # torchrl takes metadata only with a rotation
     with_rotation = PQLTrainer(**kwargs, checkpoint=Checkpoint(), checkpoint_rotation=built.checkpoint_rotation)
     assert with_rotation.checkpoint_metadata is PQLTrainer.step_and_score
+
+
+def test_a_copy_of_the_stop_signal_is_not_an_interrupt():
+    """A signal to a local sweep's process group reaches a run twice within milliseconds (directly and
+    through submitit's controller); torchrl alone takes the copy as "interrupt now", before the checkpoint."""
+    import os
+    import signal
+    import time
+
+    from torchrl.checkpoint import StopOnSignal as TorchRLStopOnSignal
+
+    from torchrl_pql.hooks import StopOnSignal
+
+    with pytest.raises(KeyboardInterrupt, match="twice"), TorchRLStopOnSignal():
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)
+    requests = []
+    with StopOnSignal(on_request=requests.append, copy_window_s=0.5) as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)  # submitit's controller forwards a SIGINT when it is interrupted
+        assert stop.signal_name == "SIGTERM" and requests == ["SIGTERM"]
+        time.sleep(0.6)
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM twice"):  # a second signal after the window still means "now"
+            os.kill(os.getpid(), signal.SIGTERM)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

@@ -1,4 +1,5 @@
 """Sweeps through submitit (debug and local executors) and their aggregation with rliable."""
+import contextlib
 import json
 
 import numpy as np
@@ -305,3 +306,64 @@ def test_local_jobs_get_sigint_back_when_this_process_ignores_it():
             assert subprocess.run(probe, capture_output=True, text=True).stdout.strip() == "True"
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_a_signal_outside_training_lets_the_run_finish_and_starts_no_other(tmp_path, monkeypatch):
+    """A job's runs train one after another; a SIGTERM during a run's final evaluation (or its data
+    loading) must not start the next run, which would train to its end before the job stopped."""
+    import os
+    import signal
+
+    from torchrl_pql import sweep as sweep_module
+    from torchrl_pql.hooks import Interrupted
+
+    trained = []
+
+    def train_run(run, sweep):
+        trained.append(run.name)
+        os.kill(os.getpid(), signal.SIGTERM)  # outside the trainer's handler, as in the final evaluation
+        return tmp_path / run.name
+
+    monkeypatch.setattr(sweep_module, "train_run", train_run)
+    runs = make_runs(["ogbench:cube-single-play-singletask-task2-v0"], ["pql"], [0, 1])
+    with pytest.raises(Interrupted, match="SIGTERM before .*pql-seed1 started"):
+        SweepJob()(runs, Sweep(tmp_path))
+    assert trained == ["pql-seed0"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target", ["sweep process", "process group"])
+def test_a_signal_stops_a_local_sweep_with_a_checkpoint_and_leaves_no_run_behind(cube, tmp_path, target):
+    """``kill <sweep pid>``: submitit's local controllers outlive the sweep process, so the sweep forwards
+    the signal and waits. ``kill -- -<pgid>``: each run gets copies of the signal, which must not cost it
+    the checkpoint."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from test_trainer import wait_for
+
+    argv = [sys.executable, "-m", "torchrl_pql.cli", "sweep", cube, *TINY, "trainer.steps=10000000", "eval.episodes=0",
+            "trainer.checkpoint_interval=1000000", "--variants", "pql", "--seeds", "0", "--final-episodes", "0",
+            "--cluster", "local", "--sweep-dir", str(tmp_path)]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    run_dir = Sweep(tmp_path).run_dir(make_runs([cube], ["pql"], [0])[0])
+    try:
+        wait_for(run_dir / "logs" / "scalars" / "train" / "loss_flow.csv", timeout=300)
+        if target == "sweep process":
+            proc.send_signal(signal.SIGTERM)
+        else:
+            os.killpg(proc.pid, signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:  # a 10^7-step run is not left behind
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    assert proc.returncode == 130, err[-3000:]
+    assert "torchrl-pql: interrupted: SIGTERM: 1 job(s) stopped" in err and "SIGTERM at step" in err, err[-3000:]
+    with pytest.raises(ProcessLookupError):  # the controller and its run are gone
+        os.killpg(proc.pid, 0)
+    checkpoints = list((run_dir / "checkpoints").glob("checkpoint-*"))
+    assert len(checkpoints) == 1 and int(checkpoints[0].name.split("-")[1]) > 0

@@ -222,7 +222,7 @@ def cmd_generate(args) -> int:
 
 def cmd_sweep(args, overrides: list[str]) -> int:
     from torchrl_pql import study
-    from torchrl_pql.sweep import Sweep, make_runs, parse_grid, submit, threads_per_job
+    from torchrl_pql.sweep import Sweep, make_runs, parse_grid, submit, threads_per_job, wait
 
     data_dir = _data_dir(args.data_dir)
     base = list(overrides)
@@ -245,8 +245,7 @@ def cmd_sweep(args, overrides: list[str]) -> int:
               + f" (logs in {sweep_dir / 'submitit'})", flush=True)
         if args.no_wait:
             return 0
-        for job in jobs:
-            job.result()  # raises with the job's traceback if a run failed
+        wait(jobs)  # raises with the job's traceback if a run failed; a signal stops the local runs, each with a checkpoint
     result = study.aggregate(study.collect(sweep, runs))
     paths = study.write(result, sweep_dir / "summary")
     print(study.to_markdown(result))

@@ -1,17 +1,19 @@
 """What torchrl 0.15's trainer and checkpoints lack for an offline PQL run, as small pieces.
 
-:class:`UpdateStepper`, :class:`TrainLog`, :class:`StepEvaluatorHook` and :class:`VideoHook`, each
-with a test of what torchrl does alone (``tests/test_hooks.py``). Checkpoints are ``torchrl_pql.checkpoints``.
+:class:`UpdateStepper`, :class:`TrainLog`, :class:`StepEvaluatorHook`, :class:`VideoHook` and
+:class:`StopOnSignal`, each with a test of what torchrl does alone (``tests/test_hooks.py``).
+Checkpoints are ``torchrl_pql.checkpoints``.
 """
 from __future__ import annotations
 
 import importlib.util
 import json
 import pathlib
+import signal
 import time
 
 import torch
-
+from torchrl.checkpoint import StopOnSignal as _StopOnSignal
 from torchrl.trainers import OptimizationStepper, TrainerHookBase
 
 from torchrl_pql.evaluate import scores
@@ -20,6 +22,28 @@ from torchrl_pql.update import NonFiniteError
 
 class Interrupted(RuntimeError):
     """SIGINT or SIGTERM arrived; a checkpoint was written."""
+
+
+class StopOnSignal(_StopOnSignal):
+    """torchrl's ``StopOnSignal`` (the first signal requests a stop at the next loop boundary, a
+    second one interrupts at once), except that a signal within ``copy_window_s`` of the first is
+    taken as a copy of it. A signal to a local sweep's process group reaches a run more than once
+    within milliseconds: directly, and through submitit's local controller, which forwards a
+    SIGTERM and answers a SIGINT with one of its own. torchrl would take a copy as "interrupt now"
+    and lose the checkpoint the first signal asked for; who means "now" signals again after the window.
+    """
+
+    def __init__(self, signals=(signal.SIGINT, signal.SIGTERM), *, on_request=None, copy_window_s: float = 1.0) -> None:
+        super().__init__(signals, on_request=on_request)
+        self.copy_window_s = copy_window_s
+        self.first_at: float | None = None
+
+    def __call__(self, signal_number: int, frame) -> None:
+        if self.first_at is None:
+            self.first_at = time.monotonic()
+        elif time.monotonic() - self.first_at < self.copy_window_s:
+            return
+        super().__call__(signal_number, frame)
 
 
 class UpdateStepper(OptimizationStepper):
@@ -268,6 +292,7 @@ __all__ = [
     "VideoHook",
     "UpdateStepper",
     "Interrupted",
+    "StopOnSignal",
     "StepEvaluatorHook",
     "TrainLog",
 ]

@@ -190,11 +190,20 @@ class SweepJob(submitit.helpers.Checkpointable):
     it with the same runs, which then skip what finished and resume what did not."""
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
+        from torchrl_pql.hooks import Interrupted, StopOnSignal
         from torchrl_pql.trainer import flushed_denormals
 
         # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
         with flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
-            return [str(train_run(run, sweep)) for run in runs]
+            # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one
+            # outside training (loading, the final evaluation) lets that run finish, and no next one start
+            with StopOnSignal() as stop:
+                done = []
+                for run in runs:
+                    if stop.requested:
+                        raise Interrupted(f"{stop.signal_name} before {run.group}/{run.name} started")
+                    done.append(str(train_run(run, sweep)))
+                return done
 
 
 def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: int = 1, partition: str | None = None,
@@ -244,6 +253,51 @@ def _sigint_inheritable(enabled: bool):
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def wait(jobs: list) -> list:
+    """Each job's result, in order (``job.result()``, which raises if a run failed).
+
+    A SIGINT or SIGTERM to this process while it waits stops the local jobs and keeps their work:
+    each job's controller gets one SIGTERM, which it forwards to its run (which writes a checkpoint
+    and stops), and they are waited for; then :class:`~torchrl_pql.hooks.Interrupted` says how each
+    stopped. submitit starts local controllers to outlive this process, so without it they would
+    train on, unseen. SLURM jobs are left to the scheduler (``scancel``). (Neither submitit nor
+    torchrl does this; hand-written.)
+
+    Ctrl-C in a terminal (a SIGINT to the whole process group) also reaches the controllers, and
+    submitit's controller answers a SIGINT by forwarding it and killing its run one second later: a
+    run that is training checkpoints in time, one that is evaluating resumes from its last
+    checkpoint. ``kill <pid>`` (SIGTERM) has no such limit.
+    """
+    from torchrl_pql.hooks import Interrupted, StopOnSignal
+
+    local = [job for job in jobs if isinstance(job, submitit.LocalJob)]
+    if not local or threading.current_thread() is not threading.main_thread():
+        return [job.result() for job in jobs]
+
+    def stop_local_jobs(name: str) -> None:
+        for job in local:
+            if not job.done():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(int(job.job_id), signal.SIGTERM)  # a local job's id is its controller's pid
+
+    results, stopped = [], []
+    with StopOnSignal(on_request=stop_local_jobs) as stop:
+        for job in jobs:
+            try:
+                results.append(job.result())
+            except Exception as err:  # noqa: BLE001 -- after a signal, a job's end is reported, not raised
+                if not stop.requested:
+                    raise
+                lines = [line.strip() for line in str(err).splitlines() if line.strip()] or [type(err).__name__]
+                how = next((line.split("Interrupted:", 1)[1].strip() for line in reversed(lines) if "Interrupted:" in line), lines[-1])
+                stopped.append(f"job {job.job_id}: {how}")
+    if stop.requested:
+        finished = len(results)
+        raise Interrupted(f"{stop.signal_name}: {len(stopped)} job(s) stopped ({'; '.join(stopped)}), {finished} had finished; "
+                          "the same command resumes the runs from their checkpoints")
+    return results
 
 
 def threads_per_job(parallel: int) -> int:

@@ -15,6 +15,7 @@ import json
 import os
 import pathlib
 import random
+import signal
 import sys
 import warnings
 
@@ -37,7 +38,7 @@ from torchrl_pql.checkpoints import (
 from torchrl_pql.config import PQLConfig, apply, from_dict, to_dict, validate
 from torchrl_pql.data import OfflineDataset, hub_name
 from torchrl_pql.evaluate import EvalPolicy, evaluate, make_evaluator, make_torchrl_env, start_as_the_evaluator
-from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, TrainLog, UpdateStepper, VideoHook
+from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, StopOnSignal, TrainLog, UpdateStepper, VideoHook
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
@@ -98,7 +99,7 @@ class PQLTrainer(OfflineToOnlineTrainer):
 
     Every other argument is ``OfflineToOnlineTrainer``'s. Checkpoints carry the step and, when
     that step was evaluated, its score (``eval_score``, for ``BestCheckpointRotation``'s
-    ``keep_best``). Four gaps of torchrl 0.15, each closed here in one place:
+    ``keep_best``). Five gaps of torchrl 0.15, each closed here in one place:
 
     - ``OfflineToOnlineTrainer`` takes no ``optimization_stepper`` argument (its base ``Trainer``
       does): the stepper is set after construction (upstream: pass it through);
@@ -108,7 +109,11 @@ class PQLTrainer(OfflineToOnlineTrainer):
     - a checkpoint is written only after the stepper has read the device's record of non-finite
       steps (:meth:`save_trainer`; upstream: a ``pre_save`` hook stage);
     - ``request_stop`` keeps its reason private: :attr:`stop_reason` is it, ``None`` while
-      training goes on (upstream: a public ``stop_reason``).
+      training goes on (upstream: a public ``stop_reason``);
+    - ``stop_on_signal`` takes any second signal as "interrupt now", even the copy of the first
+      that a signal to a local sweep's process group brings: :meth:`stop_on_signal` uses
+      :class:`~torchrl_pql.hooks.StopOnSignal`, which takes a signal within a second of the
+      first as a copy (upstream: a window in ``StopOnSignal``).
     """
 
     def __init__(self, *, update: Update, train_log: TrainLog, evaluation: StepEvaluatorHook | None = None,
@@ -136,6 +141,12 @@ class PQLTrainer(OfflineToOnlineTrainer):
     def request_stop(self, reason: str | None = None) -> None:
         super().request_stop(reason)
         self.stop_reason = reason or "stop requested"
+
+    @contextlib.contextmanager
+    def stop_on_signal(self, signals=(signal.SIGINT, signal.SIGTERM)):
+        """torchrl's ``Trainer.stop_on_signal``, with :class:`~torchrl_pql.hooks.StopOnSignal`."""
+        with StopOnSignal(signals, on_request=lambda name: self.request_stop(f"received {name}")) as stop:
+            yield stop
 
     def step_and_score(self) -> dict:
         """The checkpoint's metadata: its step, and the step's evaluation score if it has one."""
