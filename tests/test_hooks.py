@@ -256,3 +256,21 @@ def test_a_copy_of_the_stop_signal_is_not_an_interrupt():
         with pytest.raises(KeyboardInterrupt, match="SIGTERM twice"):  # a second signal after the window still means "now"
             os.kill(os.getpid(), signal.SIGTERM)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_a_stop_asked_of_the_outer_handler_carries_into_a_nested_one():
+    """A sweep's job handles signals around its runs; one that arrives while a run loads its data must
+    stop that run's trainer (a nested handler) before its first step, not after its whole budget."""
+    import os
+    import signal
+
+    from torchrl_pql.hooks import StopOnSignal
+
+    with StopOnSignal() as outer:
+        os.kill(os.getpid(), signal.SIGTERM)
+        requests = []
+        with StopOnSignal(on_request=requests.append) as inner:
+            assert inner.requested and requests == ["SIGTERM"]
+        assert signal.getsignal(signal.SIGTERM) is outer
+    with StopOnSignal() as outer, StopOnSignal() as inner:
+        assert not inner.requested

@@ -15,7 +15,7 @@ from helpers import synthetic_dataset
 from torchrl.checkpoint import Checkpoint
 
 from torchrl_pql.config import PQLConfig, apply, leaves
-from torchrl_pql.trainer import CHECKPOINTS, NonFiniteError, restore_latest, train, make_trainer, BestCheckpointRotation
+from torchrl_pql.trainer import CHECKPOINTS, Interrupted, NonFiniteError, restore_latest, train, make_trainer, BestCheckpointRotation
 
 
 # the short names users type as flags (steps, lr, compile, ...) -> dotted config paths
@@ -178,6 +178,19 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
     assert signal.Signals(sig).name in out
     payload = load_latest_checkpoint(tmp_path)
     assert payload is not None and payload["step"] > 0
+
+
+def test_a_stop_asked_before_training_stops_it_before_its_first_step(tmp_path):
+    """A sweep's job handles signals around its runs (sweep.SweepJob); one that came while a run
+    loaded its data stops the run's trainer at once, with a checkpoint, not after its budget."""
+    from torchrl_pql.hooks import StopOnSignal
+
+    with StopOnSignal():
+        os.kill(os.getpid(), signal.SIGTERM)
+        with pytest.raises(Interrupted, match="SIGTERM at step 0; checkpoint"):
+            train(config(tmp_path, steps=10**6, checkpoint_interval=10**6), synthetic_dataset())
+    payload = load_latest_checkpoint(tmp_path)
+    assert payload is not None and payload["step"] == 0  # the loop stops before its first batch
 
 
 def _wandb_history(path) -> list[dict]:

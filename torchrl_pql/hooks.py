@@ -31,12 +31,23 @@ class StopOnSignal(_StopOnSignal):
     within milliseconds: directly, and through submitit's local controller, which forwards a
     SIGTERM and answers a SIGINT with one of its own. torchrl would take a copy as "interrupt now"
     and lose the checkpoint the first signal asked for; who means "now" signals again after the window.
+
+    Nested in another one (a sweep's job around a run's trainer), it starts with the stop that the
+    outer one has already been asked for: a signal while a run's data loaded stops its training before
+    its first step, not at its end.
     """
 
     def __init__(self, signals=(signal.SIGINT, signal.SIGTERM), *, on_request=None, copy_window_s: float = 1.0) -> None:
         super().__init__(signals, on_request=on_request)
         self.copy_window_s = copy_window_s
         self.first_at: float | None = None
+
+    def __enter__(self) -> StopOnSignal:
+        super().__enter__()
+        outer = next((h for h in self._previous_handlers.values() if isinstance(h, _StopOnSignal) and h.requested), None)
+        if outer is not None and not self.requested:
+            self(signal.Signals[outer.signal_name], None)
+        return self
 
     def __call__(self, signal_number: int, frame) -> None:
         if self.first_at is None:

@@ -195,8 +195,8 @@ class SweepJob(submitit.helpers.Checkpointable):
 
         # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
         with flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
-            # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one
-            # outside training (loading, the final evaluation) lets that run finish, and no next one start
+            # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one while
+            # it loads stops it before its first step; one in its final evaluation lets it finish; no next run starts
             with StopOnSignal() as stop:
                 done = []
                 for run in runs:
@@ -293,9 +293,8 @@ def wait(jobs: list) -> list:
                 lines = [line.strip() for line in str(err).splitlines() if line.strip()] or [type(err).__name__]
                 how = next((line.split("Interrupted:", 1)[1].strip() for line in reversed(lines) if "Interrupted:" in line), lines[-1])
                 stopped.append(f"job {job.job_id}: {how}")
-    if stop.requested:
-        finished = len(results)
-        raise Interrupted(f"{stop.signal_name}: {len(stopped)} job(s) stopped ({'; '.join(stopped)}), {finished} had finished; "
+    if stopped:  # after a signal, jobs that had finished all their runs are results like any other
+        raise Interrupted(f"{stop.signal_name}: {len(stopped)} job(s) stopped ({'; '.join(stopped)}), {len(results)} had finished; "
                           "the same command resumes the runs from their checkpoints")
     return results
 
