@@ -91,6 +91,51 @@ def test_requeue_resubmits_the_same_runs(tmp_path, monkeypatch, capsys):
     assert sweep.result(runs[1])["variant"] == "fql" and sweep.result_file(runs[0]).read_text() == finished
 
 
+def test_a_preemption_signal_checkpoints_the_run_before_submitit_requeues(tmp_path, monkeypatch):
+    """submitit's requeue handler (on SIGUSR2 in a job's task) exits where it is; a run training when
+    the signal comes must first stop with a checkpoint at that step, then the handler requeues. Here
+    the handler is submitit's method, patched to record the newest checkpoint and exit as it would."""
+    import os
+    import signal
+
+    from submitit.core.job_environment import SignalHandler
+
+    import torchrl_pql.trainer as trainer
+    from helpers import synthetic_dataset
+    from test_trainer import load_latest_checkpoint
+    from torchrl_pql.config import PQLConfig, apply
+
+    data = synthetic_dataset()
+    monkeypatch.setattr(trainer, "configure_and_load", lambda dataset, overrides, data_dir=None: (
+        apply(PQLConfig(), {"data.dataset": "synthetic"}, list(overrides)), data))
+    real_make_trainer = trainer.make_trainer
+
+    def make_trainer(cfg, dataset, **kwargs):  # the scheduler's warning arrives after step 3
+        built = real_make_trainer(cfg, dataset, **kwargs)
+        built.register_op("post_optim", lambda: built.completed_steps == 3 and os.kill(os.getpid(), signal.SIGUSR2))
+        return built
+
+    monkeypatch.setattr(trainer, "make_trainer", make_trainer)
+    sweep = Sweep(tmp_path, base=(*TINY, "eval.episodes=0", "trainer.checkpoint_interval=1000", "trainer.steps=1000"))
+    runs = [Run("ogbench:a", "pql", 0), Run("ogbench:a", "fql", 0)]
+    seen = []
+
+    def requeue(handler, signum, frame=None):
+        payload = load_latest_checkpoint(sweep.run_dir(runs[0]))
+        seen.append(payload and payload["step"])
+        raise SystemExit(-1)  # submitit's _exit, after "scontrol requeue"
+
+    monkeypatch.setattr(SignalHandler, "checkpoint_and_try_requeue", requeue)
+    previous = signal.signal(signal.SIGUSR2, SignalHandler.__new__(SignalHandler).checkpoint_and_try_requeue)
+    try:
+        with pytest.raises(SystemExit):
+            SweepJob()(runs, sweep)
+    finally:
+        signal.signal(signal.SIGUSR2, previous)
+    assert seen == [3]  # a checkpoint at the signal's step (the interval's first is at 1000)
+    assert not sweep.run_dir(runs[1]).exists()  # the next run did not start
+
+
 @pytest.mark.slow
 def test_debug_sweep_trains_evaluates_and_reads_finished_runs(cube, tmp_path):
     sweep = Sweep(tmp_path / "sweep", base=(*TINY, "trainer.steps=4", "eval.interval=2", "eval.episodes=1"), final_episodes=1)
@@ -319,7 +364,7 @@ def test_a_signal_outside_training_lets_the_run_finish_and_starts_no_other(tmp_p
 
     trained = []
 
-    def train_run(run, sweep):
+    def train_run(run, sweep, **kwargs):
         trained.append(run.name)
         os.kill(os.getpid(), signal.SIGTERM)  # outside the trainer's handler, as in the final evaluation
         return tmp_path / run.name

@@ -21,7 +21,12 @@ from torchrl_pql.update import NonFiniteError
 
 
 class Interrupted(RuntimeError):
-    """SIGINT or SIGTERM arrived; a checkpoint was written."""
+    """SIGINT or SIGTERM (or another stop signal) arrived; a checkpoint was written. ``signals``:
+    the names of every stop signal that arrived, copies included, first first."""
+
+    def __init__(self, message: str, signals=()) -> None:
+        super().__init__(message)
+        self.signals = tuple(signals)
 
 
 class StopOnSignal(_StopOnSignal):
@@ -41,6 +46,7 @@ class StopOnSignal(_StopOnSignal):
         super().__init__(signals, on_request=on_request)
         self.copy_window_s = copy_window_s
         self.first_at: float | None = None
+        self.received: list[str] = []  # every signal, copies included
 
     def __enter__(self) -> StopOnSignal:
         super().__enter__()
@@ -50,6 +56,7 @@ class StopOnSignal(_StopOnSignal):
         return self
 
     def __call__(self, signal_number: int, frame) -> None:
+        self.received.append(signal.Signals(signal_number).name)
         if self.first_at is None:
             self.first_at = time.monotonic()
         elif time.monotonic() - self.first_at < self.copy_window_s:

@@ -7,7 +7,8 @@ submitit (``AutoExecutor``) does the scheduling: ``--cluster slurm`` submits one
 per run as a SLURM array (``--array-parallelism`` at a time), ``local`` runs
 ``--parallel`` local processes, ``debug`` runs in this process. Every job is
 ``Checkpointable``: on a SLURM preemption or time-out submitit requeues it with the
-same arguments, and since a run always resumes from its newest checkpoint and a
+same arguments (a training run first checkpoints at the signal: :class:`SweepJob`),
+and since a run always resumes from its newest checkpoint and a
 finished run (its result file exists) is read, not rerun, a requeued job, or the
 same sweep command run again, continues where the runs stopped.
 
@@ -143,9 +144,10 @@ class Sweep:
         return self.result_file(run).exists() and self.result(run) is None
 
 
-def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
+def train_run(run: Run, sweep: Sweep, log=print, stop_signals=(signal.SIGINT, signal.SIGTERM)) -> pathlib.Path:
     """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
-    writes its compact result; a run whose result exists is not touched."""
+    writes its compact result; a run whose result exists is not touched. ``stop_signals``: as
+    :func:`~torchrl_pql.trainer.train`'s."""
     from torchrl_pql.trainer import configure_and_load, evaluate_run, train
 
     result_file = sweep.result_file(run)
@@ -160,7 +162,7 @@ def train_run(run: Run, sweep: Sweep, log=print) -> pathlib.Path:
     if metrics is None or settings(_overrides(metrics["config"])) != settings(_overrides(to_dict(cfg))):
         # not trained, or trained with other settings: a resume continues it (a longer budget) or
         # refuses it, naming the keys (rundir.check_resume)
-        metrics = train(cfg, dataset, resume=True, log=log)
+        metrics = train(cfg, dataset, resume=True, log=log, stop_signals=stop_signals)
     final = None
     if sweep.final_episodes:
         final = evaluate_run(run_dir, episodes=sweep.final_episodes, data_dir=sweep.data_dir)
@@ -187,12 +189,22 @@ def _overrides(config: dict, prefix: str = "") -> list[str]:
 
 class SweepJob(submitit.helpers.Checkpointable):
     """A submitit job: its runs, one after another. ``Checkpointable``'s requeue resubmits
-    it with the same runs, which then skip what finished and resume what did not."""
+    it with the same runs, which then skip what finished and resume what did not.
+
+    submitit's requeue handler runs on the scheduler's pre-emption signal (SLURM's warning before
+    a time limit or a pre-emption; the local controller's before its time-out) and exits at once,
+    wherever training is. While a run trains, the signal first stops it with a checkpoint (its
+    trainer handles it like SIGTERM); then it is raised again for submitit, which requeues the job.
+    Without this, the requeued run resumed from its last interval checkpoint (up to
+    ``trainer.checkpoint_interval`` steps lost). (submitit leaves this to the job; hand-written.)
+    """
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
         from torchrl_pql.hooks import Interrupted, StopOnSignal
         from torchrl_pql.trainer import flushed_denormals
 
+        preemption = _requeue_signal()
+        stop_signals = (signal.SIGINT, signal.SIGTERM, *([preemption] if preemption else []))
         # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
         with flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
             # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one while
@@ -202,8 +214,29 @@ class SweepJob(submitit.helpers.Checkpointable):
                 for run in runs:
                     if stop.requested:
                         raise Interrupted(f"{stop.signal_name} before {run.group}/{run.name} started")
-                    done.append(str(train_run(run, sweep)))
-                return done
+                    try:
+                        done.append(str(train_run(run, sweep, stop_signals=stop_signals)))
+                    except Interrupted as err:
+                        if preemption is None or preemption.name not in err.signals:
+                            raise
+                        interrupted = err
+                        break
+                else:
+                    return done
+        signal.raise_signal(preemption)  # submitit's handler, restored: it requeues the job and exits
+        raise interrupted  # a handler that neither requeued nor exited
+
+
+def _requeue_signal() -> signal.Signals | None:
+    """The signal that submitit's requeue handler is installed for in this process (a submitit job's
+    task: SIGUSR2 unless ``SUBMITIT_PREEMPT_SIGNAL`` says otherwise), or None."""
+    from submitit.core.job_environment import SignalHandler
+
+    for number in signal.valid_signals():
+        handler = signal.getsignal(number)
+        if getattr(handler, "__func__", None) is SignalHandler.checkpoint_and_try_requeue:
+            return signal.Signals(number)
+    return None
 
 
 def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: int = 1, partition: str | None = None,

@@ -293,14 +293,16 @@ def _rotation(cfg: PQLConfig, run_dir: pathlib.Path) -> BestCheckpointRotation:
     return BestCheckpointRotation(run_dir / CHECKPOINTS, keep_last=cfg.trainer.keep_last, keep_best=("eval_score", "max"))
 
 
-def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print) -> dict:
+def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print,
+          stop_signals=(signal.SIGINT, signal.SIGTERM)) -> dict:
     """Trains ``cfg.trainer.steps`` offline gradient steps, then ``cfg.trainer.online_steps`` online
     ones (one environment step each), through torchrl's OfflineToOnlineTrainer; returns the run's metrics.
 
     With ``resume``, continues from the run directory's newest readable checkpoint.
     torch's thread count, denormal flushing and the torch, numpy and ``random`` global
-    generators are left as the caller had them. Raises :class:`Interrupted` after a checkpoint on SIGINT/SIGTERM, and
-    :class:`NonFiniteError` (no checkpoint after the fault) on a NaN or inf.
+    generators are left as the caller had them. Raises :class:`Interrupted` after a checkpoint on any of
+    ``stop_signals`` (a sweep's job adds its scheduler's pre-emption signal), and :class:`NonFiniteError`
+    (no checkpoint after the fault) on a NaN or inf.
     """
     validate(cfg)
     run_dir = _run_dir(cfg)
@@ -324,7 +326,7 @@ def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=
                 if cfg.trainer.flush_denormal and (covered := denormal_flush_coverage()) < 1:
                     log(f"note: denormals are flushed on {covered:.0%} of a parallel operation's work: torch's threads "
                         "started before; call torchrl_pql.trainer.flush_denormals() before any torch work to cover them")
-                return _train(cfg, dataset, run_dir, resume=resume, log=log)
+                return _train(cfg, dataset, run_dir, resume=resume, log=log, stop_signals=stop_signals)
         finally:  # as the caller had them
             torch.set_num_threads(threads)
             np.random.set_state(numpy_state)
@@ -351,7 +353,7 @@ def flushed_denormals(enabled: bool = True):
         torch.set_flush_denormal(before)
 
 
-def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, resume: bool, log) -> dict:
+def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, resume: bool, log, stop_signals) -> dict:
     torch.manual_seed(cfg.trainer.seed)
     np.random.seed(cfg.trainer.seed)
     random.seed(cfg.trainer.seed)
@@ -360,12 +362,13 @@ def _train(cfg: PQLConfig, dataset: OfflineDataset, run_dir: pathlib.Path, *, re
         path = restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=log)
         log(f"resumed {run_dir} at step {trainer.completed_steps} ({path.name})" if path else f"no checkpoint in {run_dir}; starting from step 0")
     (run_dir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
-    with trainer.stop_on_signal() as stop:
+    with trainer.stop_on_signal(stop_signals) as stop:
         trainer.train()
     history = trainer.train_log.history
     metrics = {"config": to_dict(cfg), "dataset": dataset.name, **history}
     if stop.requested:
-        raise Interrupted(f"{stop.signal_name} at step {trainer.completed_steps}; checkpoint {trainer.checkpoint_rotation.latest()}")
+        raise Interrupted(f"{stop.signal_name} at step {trainer.completed_steps}; checkpoint {trainer.checkpoint_rotation.latest()}",
+                          signals=stop.received)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics
 
