@@ -248,13 +248,15 @@ def test_a_copy_of_the_stop_signal_is_not_an_interrupt():
         os.kill(os.getpid(), signal.SIGTERM)
         os.kill(os.getpid(), signal.SIGTERM)
     requests = []
-    with StopOnSignal(on_request=requests.append, copy_window_s=0.5) as stop:
+    with StopOnSignal((signal.SIGINT, signal.SIGTERM, signal.SIGUSR2), on_request=requests.append, copy_window_s=0.5) as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         os.kill(os.getpid(), signal.SIGINT)  # submitit's controller forwards a SIGINT when it is interrupted
         assert stop.signal_name == "SIGTERM" and requests == ["SIGTERM"]
         time.sleep(0.6)
-        with pytest.raises(KeyboardInterrupt, match="SIGTERM twice"):  # a second signal after the window still means "now"
+        os.kill(os.getpid(), signal.SIGUSR2)  # a scheduler's pre-emption warning after its SIGTERM: never "now"
+        with pytest.raises(KeyboardInterrupt, match="SIGTERM twice"):  # a second SIGTERM after the window still means "now"
             os.kill(os.getpid(), signal.SIGTERM)
+    assert stop.received == ["SIGTERM", "SIGINT", "SIGUSR2", "SIGTERM"] and requests == ["SIGTERM"]
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 

@@ -1,9 +1,12 @@
 """Sweeps through submitit (debug and local executors) and their aggregation with rliable."""
 import contextlib
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
+import submitit
 
 from torchrl_pql import study
 from torchrl_pql.cli import main
@@ -374,6 +377,41 @@ def test_a_signal_outside_training_lets_the_run_finish_and_starts_no_other(tmp_p
     with pytest.raises(Interrupted, match="SIGTERM before .*pql-seed1 started"):
         SweepJob()(runs, Sweep(tmp_path))
     assert trained == ["pql-seed0"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+class EndedJob(submitit.LocalJob):
+    """A local job that has ended, as ``job.result()`` reports it; the first one asked is where a
+    SIGTERM reaches the sweep process."""
+
+    def __init__(self, job_id: str, error: str | None, signal_here: bool = False):
+        self._job_id, self.error, self.signal_here = job_id, error, signal_here
+
+    def done(self, force_check=False):
+        return True
+
+    def result(self):
+        if self.signal_here:
+            os.kill(os.getpid(), signal.SIGTERM)
+        if self.error is not None:
+            raise submitit.core.utils.FailedJobError(f"Job (task=0) failed during processing with trace:\n{self.error}")
+        return ["result.json"]
+
+    def __del__(self):
+        pass
+
+
+def test_after_a_signal_a_sweep_reports_stopped_jobs_as_stopped_and_failed_ones_as_failures():
+    from torchrl_pql.hooks import Interrupted
+    from torchrl_pql.sweep import wait
+
+    stopped = "Traceback ...\ntorchrl_pql.hooks.Interrupted: SIGTERM at step 7; checkpoint c-7\n"
+    with pytest.raises(Interrupted, match=r"SIGTERM: 2 job\(s\) stopped \(job 1: SIGTERM at step 7; checkpoint c-7; job 3: .*\), 1 had finished"):
+        wait([EndedJob("1", stopped, signal_here=True), EndedJob("2", None), EndedJob("3", stopped)])
+    crash = "Traceback ...\ntorchrl_pql.update.NonFiniteError: loss_qvalue is NaN at step 5\n"
+    with pytest.raises(submitit.core.utils.FailedJobError, match="NonFiniteError"):  # not "stopped", not exit 130
+        wait([EndedJob("1", stopped, signal_here=True), EndedJob("2", crash)])
+    assert wait([EndedJob("1", None, signal_here=True)]) == [["result.json"]]  # it had finished: no interrupt
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 

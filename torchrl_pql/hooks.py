@@ -36,6 +36,9 @@ class StopOnSignal(_StopOnSignal):
     within milliseconds: directly, and through submitit's local controller, which forwards a
     SIGTERM and answers a SIGINT with one of its own. torchrl would take a copy as "interrupt now"
     and lose the checkpoint the first signal asked for; who means "now" signals again after the window.
+    Only SIGINT and SIGTERM (a person's, or a scheduler's last word) ever mean "now": another stop
+    signal, such as a scheduler's pre-emption warning that may follow a SIGTERM seconds later, only
+    adds its name to :attr:`received`.
 
     Nested in another one (a sweep's job around a run's trainer), it starts with the stop that the
     outer one has already been asked for: a signal while a run's data loaded stops its training before
@@ -49,8 +52,8 @@ class StopOnSignal(_StopOnSignal):
         self.received: list[str] = []  # every signal, copies included
 
     def __enter__(self) -> StopOnSignal:
+        outer = next((h for h in map(signal.getsignal, self.signals) if isinstance(h, _StopOnSignal) and h.requested), None)
         super().__enter__()
-        outer = next((h for h in self._previous_handlers.values() if isinstance(h, _StopOnSignal) and h.requested), None)
         if outer is not None and not self.requested:
             self(signal.Signals[outer.signal_name], None)
         return self
@@ -59,7 +62,7 @@ class StopOnSignal(_StopOnSignal):
         self.received.append(signal.Signals(signal_number).name)
         if self.first_at is None:
             self.first_at = time.monotonic()
-        elif time.monotonic() - self.first_at < self.copy_window_s:
+        elif time.monotonic() - self.first_at < self.copy_window_s or signal_number not in (signal.SIGINT, signal.SIGTERM):
             return
         super().__call__(signal_number, frame)
 

@@ -33,7 +33,9 @@ import time
 import submitit
 
 from torchrl_pql.config import PQLConfig, apply, leaves, to_dict
+from torchrl_pql.hooks import Interrupted, StopOnSignal
 from torchrl_pql.rundir import slug
+from torchrl_pql.trainer import flushed_denormals
 
 CLUSTERS = ("local", "slurm", "debug")
 
@@ -200,29 +202,27 @@ class SweepJob(submitit.helpers.Checkpointable):
     """
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
-        from torchrl_pql.hooks import Interrupted, StopOnSignal
-        from torchrl_pql.trainer import flushed_denormals
-
-        preemption = _requeue_signal()
-        stop_signals = (signal.SIGINT, signal.SIGTERM, *([preemption] if preemption else []))
-        # first, so torch's worker threads inherit it; as it was after (the debug cluster runs jobs in the caller's process)
-        with flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
-            # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one while
-            # it loads stops it before its first step; one in its final evaluation lets it finish; no next run starts
-            with StopOnSignal() as stop:
-                done = []
-                for run in runs:
-                    if stop.requested:
-                        raise Interrupted(f"{stop.signal_name} before {run.group}/{run.name} started")
-                    try:
-                        done.append(str(train_run(run, sweep, stop_signals=stop_signals)))
-                    except Interrupted as err:
-                        if preemption is None or preemption.name not in err.signals:
-                            raise
-                        interrupted = err
-                        break
-                else:
-                    return done
+        # First, so that no signal falls between submitit's handlers (which ignore SIGTERM) and these:
+        # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one while
+        # it loads stops it before its first step; one in its final evaluation lets it finish; no next
+        # run starts. Denormals are flushed before any torch work, so torch's worker threads inherit
+        # it; as they were after (the debug cluster runs jobs in the caller's process).
+        with StopOnSignal() as stop, flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
+            preemption = _requeue_signal()
+            stop_signals = (signal.SIGINT, signal.SIGTERM, *([preemption] if preemption else []))
+            done = []
+            for run in runs:
+                if stop.requested:
+                    raise Interrupted(f"{stop.signal_name} before {run.group}/{run.name} started", signals=stop.received)
+                try:
+                    done.append(str(train_run(run, sweep, stop_signals=stop_signals)))
+                except Interrupted as err:
+                    if preemption is None or preemption.name not in err.signals:
+                        raise
+                    interrupted = err
+                    break
+            else:
+                return done
         signal.raise_signal(preemption)  # submitit's handler, restored: it requeues the job and exits
         raise interrupted  # a handler that neither requeued nor exited
 
@@ -300,11 +300,10 @@ def wait(jobs: list) -> list:
 
     Ctrl-C in a terminal (a SIGINT to the whole process group) also reaches the controllers, and
     submitit's controller answers a SIGINT by forwarding it and killing its run one second later: a
-    run that is training checkpoints in time, one that is evaluating resumes from its last
-    checkpoint. ``kill <pid>`` (SIGTERM) has no such limit.
+    run that is training usually writes its checkpoint in that second; one that is evaluating, or
+    slower to save, resumes from its previous checkpoint (checkpoints are written atomically).
+    ``kill <pid>`` (SIGTERM) has no such limit.
     """
-    from torchrl_pql.hooks import Interrupted, StopOnSignal
-
     local = [job for job in jobs if isinstance(job, submitit.LocalJob)]
     if not local or threading.current_thread() is not threading.main_thread():
         return [job.result() for job in jobs]
@@ -315,20 +314,24 @@ def wait(jobs: list) -> list:
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(int(job.job_id), signal.SIGTERM)  # a local job's id is its controller's pid
 
-    results, stopped = [], []
+    results, stopped, failed = [], [], []
     with StopOnSignal(on_request=stop_local_jobs) as stop:
         for job in jobs:
             try:
                 results.append(job.result())
-            except Exception as err:  # noqa: BLE001 -- after a signal, a job's end is reported, not raised
+            except Exception as err:  # noqa: BLE001 -- after a signal, every job is waited for first
                 if not stop.requested:
                     raise
-                lines = [line.strip() for line in str(err).splitlines() if line.strip()] or [type(err).__name__]
-                how = next((line.split("Interrupted:", 1)[1].strip() for line in reversed(lines) if "Interrupted:" in line), lines[-1])
-                stopped.append(f"job {job.job_id}: {how}")
+                how = [line.split("Interrupted:", 1)[1].strip() for line in str(err).splitlines() if "Interrupted:" in line]
+                if how:
+                    stopped.append(f"job {job.job_id}: {how[-1]}")
+                else:
+                    failed.append(err)
+    if failed:  # a job that failed otherwise is reported as it would have been without the signal
+        raise failed[0]
     if stopped:  # after a signal, jobs that had finished all their runs are results like any other
         raise Interrupted(f"{stop.signal_name}: {len(stopped)} job(s) stopped ({'; '.join(stopped)}), {len(results)} had finished; "
-                          "the same command resumes the runs from their checkpoints")
+                          "the same command resumes the runs from their checkpoints", signals=stop.received)
     return results
 
 
