@@ -29,6 +29,9 @@ class Interrupted(RuntimeError):
         self.signals = tuple(signals)
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # torchrl's defaults; the only ones that ever mean "now"
+
+
 class StopOnSignal(_StopOnSignal):
     """torchrl's ``StopOnSignal`` (the first signal requests a stop at the next loop boundary, a
     second one interrupts at once), except that a signal within ``copy_window_s`` of the first is
@@ -45,7 +48,7 @@ class StopOnSignal(_StopOnSignal):
     its first step, not at its end.
     """
 
-    def __init__(self, signals=(signal.SIGINT, signal.SIGTERM), *, on_request=None, copy_window_s: float = 1.0) -> None:
+    def __init__(self, signals=STOP_SIGNALS, *, on_request=None, copy_window_s: float = 1.0) -> None:
         super().__init__(signals, on_request=on_request)
         self.copy_window_s = copy_window_s
         self.first_at: float | None = None
@@ -62,7 +65,7 @@ class StopOnSignal(_StopOnSignal):
         self.received.append(signal.Signals(signal_number).name)
         if self.first_at is None:
             self.first_at = time.monotonic()
-        elif time.monotonic() - self.first_at < self.copy_window_s or signal_number not in (signal.SIGINT, signal.SIGTERM):
+        elif time.monotonic() - self.first_at < self.copy_window_s or signal_number not in STOP_SIGNALS:
             return
         super().__call__(signal_number, frame)
 
@@ -314,6 +317,7 @@ __all__ = [
     "UpdateStepper",
     "Interrupted",
     "StopOnSignal",
+    "STOP_SIGNALS",
     "StepEvaluatorHook",
     "TrainLog",
 ]

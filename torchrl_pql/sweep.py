@@ -33,7 +33,7 @@ import time
 import submitit
 
 from torchrl_pql.config import PQLConfig, apply, leaves, to_dict
-from torchrl_pql.hooks import Interrupted, StopOnSignal
+from torchrl_pql.hooks import STOP_SIGNALS, Interrupted, StopOnSignal
 from torchrl_pql.rundir import slug
 from torchrl_pql.trainer import flushed_denormals
 
@@ -146,7 +146,7 @@ class Sweep:
         return self.result_file(run).exists() and self.result(run) is None
 
 
-def train_run(run: Run, sweep: Sweep, log=print, stop_signals=(signal.SIGINT, signal.SIGTERM)) -> pathlib.Path:
+def train_run(run: Run, sweep: Sweep, log=print, stop_signals=STOP_SIGNALS) -> pathlib.Path:
     """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
     writes its compact result; a run whose result exists is not touched. ``stop_signals``: as
     :func:`~torchrl_pql.trainer.train`'s."""
@@ -209,7 +209,7 @@ class SweepJob(submitit.helpers.Checkpointable):
         # it; as they were after (the debug cluster runs jobs in the caller's process).
         with StopOnSignal() as stop, flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
             preemption = _requeue_signal()
-            stop_signals = (signal.SIGINT, signal.SIGTERM, *([preemption] if preemption else []))
+            stop_signals = (*STOP_SIGNALS, *([preemption] if preemption else []))
             done = []
             for run in runs:
                 if stop.requested:

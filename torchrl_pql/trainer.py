@@ -15,7 +15,6 @@ import json
 import os
 import pathlib
 import random
-import signal
 import sys
 import warnings
 
@@ -38,7 +37,7 @@ from torchrl_pql.checkpoints import (
 from torchrl_pql.config import PQLConfig, apply, from_dict, to_dict, validate
 from torchrl_pql.data import OfflineDataset, hub_name
 from torchrl_pql.evaluate import EvalPolicy, evaluate, make_evaluator, make_torchrl_env, start_as_the_evaluator
-from torchrl_pql.hooks import Interrupted, StepEvaluatorHook, StopOnSignal, TrainLog, UpdateStepper, VideoHook
+from torchrl_pql.hooks import STOP_SIGNALS, Interrupted, StepEvaluatorHook, StopOnSignal, TrainLog, UpdateStepper, VideoHook
 from torchrl_pql.loss import PQLLoss
 from torchrl_pql.networks import make_pql_networks
 from torchrl_pql.online import collector_factory, make_replay_buffer
@@ -143,7 +142,7 @@ class PQLTrainer(OfflineToOnlineTrainer):
         self.stop_reason = reason or "stop requested"
 
     @contextlib.contextmanager
-    def stop_on_signal(self, signals=(signal.SIGINT, signal.SIGTERM)):
+    def stop_on_signal(self, signals=STOP_SIGNALS):
         """torchrl's ``Trainer.stop_on_signal``, with :class:`~torchrl_pql.hooks.StopOnSignal`."""
         with StopOnSignal(signals, on_request=lambda name: self.request_stop(f"received {name}")) as stop:
             yield stop
@@ -294,7 +293,7 @@ def _rotation(cfg: PQLConfig, run_dir: pathlib.Path) -> BestCheckpointRotation:
 
 
 def train(cfg: PQLConfig, dataset: OfflineDataset, *, resume: bool = False, log=print,
-          stop_signals=(signal.SIGINT, signal.SIGTERM)) -> dict:
+          stop_signals=STOP_SIGNALS) -> dict:
     """Trains ``cfg.trainer.steps`` offline gradient steps, then ``cfg.trainer.online_steps`` online
     ones (one environment step each), through torchrl's OfflineToOnlineTrainer; returns the run's metrics.
 
