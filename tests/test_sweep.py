@@ -2,7 +2,10 @@
 import contextlib
 import json
 import os
+import pathlib
+import re
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -179,8 +182,6 @@ def test_a_result_of_other_settings_is_not_reused(cube, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_local_job_killed_mid_run_resumes_from_its_checkpoint_when_resubmitted(cube, tmp_path):
-    import time
-
     settings = (*TINY, "eval.episodes=0", "trainer.checkpoint_interval=20")
     sweep = Sweep(tmp_path / "sweep", base=(*settings, "trainer.steps=10000000"))  # it cannot finish before the kill
     runs = make_runs([cube], ["pql"], [0])
@@ -401,6 +402,29 @@ class EndedJob(submitit.LocalJob):
         pass
 
 
+class LingeringJob(EndedJob):
+    """Its result is readable while its controller is still exiting: ``done()`` is False ``polls`` times."""
+
+    def __init__(self, job_id: str, polls: int):
+        super().__init__(job_id, None)
+        self.polls = polls
+
+    def done(self, force_check=False):
+        self.polls -= 1
+        return self.polls < 0
+
+
+def test_a_local_sweep_returns_once_its_controllers_have_exited():
+    """The sweep used to return as soon as it could read the results, while the run's process and its
+    controller were still exiting: a process was left in the group after the sweep had exited."""
+    from torchrl_pql.sweep import wait
+
+    job = LingeringJob("1", polls=3)
+    assert wait([job]) == [["result.json"]] and job.polls < 0
+    with pytest.warns(RuntimeWarning, match=r"local job\(s\) 2 still running 0.1 s after their result"):
+        assert wait([LingeringJob("2", polls=10**9)], linger_s=0.1) == [["result.json"]]
+
+
 def test_after_a_signal_a_sweep_reports_stopped_jobs_as_stopped_and_failed_ones_as_failures():
     from torchrl_pql.hooks import Interrupted
     from torchrl_pql.sweep import wait
@@ -413,6 +437,18 @@ def test_after_a_signal_a_sweep_reports_stopped_jobs_as_stopped_and_failed_ones_
         wait([EndedJob("1", stopped, signal_here=True), EndedJob("2", crash)])
     assert wait([EndedJob("1", None, signal_here=True)]) == [["result.json"]]  # it had finished: no interrupt
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def live_in_group(pgid: int) -> list[str]:
+    """The processes of group ``pgid`` still running, from /proc: a zombie (dead, for its new parent,
+    init, to reap) is not one, and this machine's init reaps them seconds late."""
+    live = []
+    for stat in pathlib.Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            state, _, group = stat.read_text().rsplit(")", 1)[1].split()[:3]
+            if int(group) == pgid and state != "Z":
+                live.append(f"{stat.parent.name} {(stat.parent / 'cmdline').read_bytes()[:200]!r}")
+    return live
 
 
 @pytest.mark.slow
@@ -440,13 +476,20 @@ def test_a_signal_stops_a_local_sweep_with_a_checkpoint_and_leaves_no_run_behind
         else:
             os.killpg(proc.pid, signal.SIGTERM)
         out, err = proc.communicate(timeout=120)
+        controller = re.search(r"job (\d+): SIGTERM at step", err)
+        if controller:  # the sweep reaped its controller, which reaped its run, before it exited
+            with pytest.raises(ProcessLookupError):
+                os.kill(int(controller.group(1)), 0)
+        # what the run started (multiprocessing's resource tracker) ends with it, orphaned: within a moment
+        deadline = time.monotonic() + 10
+        while (left := live_in_group(proc.pid)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not left, left
     finally:  # a 10^7-step run is not left behind
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=60)
     assert proc.returncode == 130, err[-3000:]
-    assert "torchrl-pql: interrupted: SIGTERM: 1 job(s) stopped" in err and "SIGTERM at step" in err, err[-3000:]
-    with pytest.raises(ProcessLookupError):  # the controller and its run are gone
-        os.killpg(proc.pid, 0)
+    assert "torchrl-pql: interrupted: SIGTERM: 1 job(s) stopped" in err and controller, err[-3000:]
     checkpoints = list((run_dir / "checkpoints").glob("checkpoint-*"))
     assert len(checkpoints) == 1 and int(checkpoints[0].name.split("-")[1]) > 0

@@ -29,6 +29,7 @@ import signal
 import statistics
 import threading
 import time
+import warnings
 
 import submitit
 
@@ -288,7 +289,7 @@ def _sigint_inheritable(enabled: bool):
         signal.signal(signal.SIGINT, previous)
 
 
-def wait(jobs: list) -> list:
+def wait(jobs: list, *, linger_s: float = 60.0) -> list:
     """Each job's result, in order (``job.result()``, which raises if a run failed).
 
     A SIGINT or SIGTERM to this process while it waits stops the local jobs and keeps their work:
@@ -303,6 +304,10 @@ def wait(jobs: list) -> list:
     run that is training usually writes its checkpoint in that second; one that is evaluating, or
     slower to save, resumes from its previous checkpoint (checkpoints are written atomically).
     ``kill <pid>`` (SIGTERM) has no such limit.
+
+    A local job's result is readable before its run's process and controller have exited; this
+    returns (or raises) only once they have, or ``linger_s`` later with a warning naming those
+    still running, so a sweep that has exited leaves no process behind.
     """
     local = [job for job in jobs if isinstance(job, submitit.LocalJob)]
     if not local or threading.current_thread() is not threading.main_thread():
@@ -327,6 +332,12 @@ def wait(jobs: list) -> list:
                     stopped.append(f"job {job.job_id}: {how[-1]}")
                 else:
                     failed.append(err)
+        deadline = time.monotonic() + linger_s
+        while any(not job.done() for job in local) and time.monotonic() < deadline:
+            time.sleep(0.05)  # done() polls the controller, which reaps its run before it exits
+    if left := [job.job_id for job in local if not job.done()]:
+        warnings.warn(f"local job(s) {', '.join(left)} still running {linger_s:g} s after their result "
+                      "(a local job's id is its controller's pid)", RuntimeWarning, stacklevel=2)
     if failed:  # a job that failed otherwise is reported as it would have been without the signal
         raise failed[0]
     if stopped:  # after a signal, jobs that had finished all their runs are results like any other
