@@ -5,6 +5,7 @@ import os
 import pathlib
 import re
 import signal
+import threading
 import time
 
 import numpy as np
@@ -421,6 +422,11 @@ def test_a_local_sweep_returns_once_its_controllers_have_exited():
 
     job = LingeringJob("1", polls=3)
     assert wait([job]) == [["result.json"]] and job.polls < 0
+    job, results = LingeringJob("1", polls=3), []  # off the main thread no signal is handled; the wait is the same
+    thread = threading.Thread(target=lambda: results.append(wait([job])))
+    thread.start()
+    thread.join()
+    assert results == [[["result.json"]]] and job.polls < 0
     with pytest.warns(RuntimeWarning, match=r"local job\(s\) 2 still running 0.1 s after their result"):
         assert wait([LingeringJob("2", polls=10**9)], linger_s=0.1) == [["result.json"]]
 

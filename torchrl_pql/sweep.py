@@ -306,12 +306,14 @@ def wait(jobs: list, *, linger_s: float = 60.0) -> list:
     ``kill <pid>`` (SIGTERM) has no such limit.
 
     A local job's result is readable before its run's process and controller have exited; this
-    returns (or raises) only once they have, or ``linger_s`` later with a warning naming those
-    still running, so a sweep that has exited leaves no process behind.
+    returns, or raises after a signal, only once they have (or ``linger_s`` later, with a warning
+    naming those still running), so a sweep that has exited leaves no process behind.
     """
     local = [job for job in jobs if isinstance(job, submitit.LocalJob)]
     if not local or threading.current_thread() is not threading.main_thread():
-        return [job.result() for job in jobs]
+        results = [job.result() for job in jobs]
+        _wait_for_exit(local, linger_s)
+        return results
 
     def stop_local_jobs(name: str) -> None:
         for job in local:
@@ -332,18 +334,24 @@ def wait(jobs: list, *, linger_s: float = 60.0) -> list:
                     stopped.append(f"job {job.job_id}: {how[-1]}")
                 else:
                     failed.append(err)
-        deadline = time.monotonic() + linger_s
-        while any(not job.done() for job in local) and time.monotonic() < deadline:
-            time.sleep(0.05)  # done() polls the controller, which reaps its run before it exits
-    if left := [job.job_id for job in local if not job.done()]:
-        warnings.warn(f"local job(s) {', '.join(left)} still running {linger_s:g} s after their result "
-                      "(a local job's id is its controller's pid)", RuntimeWarning, stacklevel=2)
+        _wait_for_exit(local, linger_s)
     if failed:  # a job that failed otherwise is reported as it would have been without the signal
         raise failed[0]
     if stopped:  # after a signal, jobs that had finished all their runs are results like any other
         raise Interrupted(f"{stop.signal_name}: {len(stopped)} job(s) stopped ({'; '.join(stopped)}), {len(results)} had finished; "
                           "the same command resumes the runs from their checkpoints", signals=stop.received)
     return results
+
+
+def _wait_for_exit(local: list, linger_s: float) -> None:
+    """Waits until each local job's controller has exited (``done()`` polls it, and it reaps its run
+    before it exits), for at most ``linger_s``; warns naming the controllers still running."""
+    deadline = time.monotonic() + linger_s
+    while any(not job.done() for job in local) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if left := [job.job_id for job in local if not job.done()]:
+        warnings.warn(f"local job(s) {', '.join(left)} still running {linger_s:g} s after their result "
+                      "(a local job's id is its controller's pid)", RuntimeWarning, stacklevel=3)
 
 
 def threads_per_job(parallel: int) -> int:
