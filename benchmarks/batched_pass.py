@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from torchrl_pql import make_pql_networks
 from torchrl_pql.jacobian import mlp_jvp
-from torchrl_pql.trainer import flush_denormals
+from torchrl_pql.process import flush_denormals
 
 
 def main():

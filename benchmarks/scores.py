@@ -24,9 +24,11 @@ import pathlib
 import sys
 
 from machine import hardware
+
 from torchrl_pql import study
 from torchrl_pql.data import default_data_dir
-from torchrl_pql.hooks import Interrupted
+from torchrl_pql.options import SWEEP_VARIANTS
+from torchrl_pql.signals import Interrupted
 from torchrl_pql.sweep import CLUSTERS, Run, Sweep, dataset_label, make_runs, parse_grid, submit, threads_per_job, wait
 
 DEFAULT_DATASET = "ogbench:cube-single-play-singletask-task2-v0"
@@ -64,7 +66,7 @@ def main():
     parser.add_argument("--profile", choices=sorted(PROFILES), default="study")
     parser.add_argument("--datasets", nargs="+",
                         help=f"default: {DEFAULT_DATASET}; with --collect, default: every dataset that has finished runs")
-    parser.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
+    parser.add_argument("--variants", nargs="+", default=list(SWEEP_VARIANTS),
                         help="each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3])
     parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2")

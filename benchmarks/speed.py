@@ -29,6 +29,7 @@ import time
 import tensordict
 import torch
 import torchrl
+from machine import hardware
 from tensordict import TensorDict
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import flop_registry
@@ -36,8 +37,7 @@ from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
 from torchrl_pql.config import COMPILE_MODES
-from machine import hardware
-from torchrl_pql.trainer import denormal_flush_coverage, flush_denormals
+from torchrl_pql.process import denormal_flush_coverage, flush_denormals
 from torchrl_pql.update import make_update
 
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
@@ -152,7 +152,6 @@ class JaxContender:
 
     def __init__(self, hidden, obs, act, batch_size):
         import jax
-
         from jax_fql import compile_fql
 
         self.name, self._jax = JAX_FQL, jax

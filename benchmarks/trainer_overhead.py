@@ -25,7 +25,8 @@ from helpers import synthetic_dataset  # noqa: E402
 
 from torchrl_pql.config import PQLConfig, apply  # noqa: E402
 from torchrl_pql.online import make_replay_buffer  # noqa: E402
-from torchrl_pql.trainer import build_loss, build_optimizer, flush_denormals, make_trainer  # noqa: E402
+from torchrl_pql.process import flush_denormals  # noqa: E402
+from torchrl_pql.trainer import build_loss, build_optimizer, make_trainer  # noqa: E402
 from torchrl_pql.update import make_update  # noqa: E402
 
 

@@ -6,8 +6,8 @@ import types
 import pytest
 import submitit  # noqa: F401  (see below)
 import torch
-
 from helpers import ACT, OBS, make_batch
+
 from torchrl_pql import make_pql_networks
 
 # submitit configures logging when it is first imported (logging.config.dictConfig), and that closes every

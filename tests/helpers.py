@@ -1,11 +1,12 @@
 """Test helpers: batches, datasets without an environment, a local Minari dataset, the committed
 data fixtures (tests/fixtures/data: ``python tests/helpers.py`` remakes them)."""
+import contextlib
+import os
 import pathlib
 import shutil
 
 import torch
 from tensordict import TensorDict
-
 
 OBS, ACT, BATCH = 7, 3, 16
 
@@ -45,10 +46,6 @@ def synthetic_dataset(n=512, obs=OBS, act=ACT, seed=0, reward=None):
         name="synthetic", source="memory", data=td, make_env=no_env,
         action_low=-np.ones(act), action_high=np.ones(act), hub="synthetic",
     )
-
-
-import contextlib
-import os
 
 
 @contextlib.contextmanager

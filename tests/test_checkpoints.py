@@ -8,10 +8,11 @@ import shutil
 
 import pytest
 import torch
-from torchrl.checkpoint import Checkpoint
-
 from helpers import synthetic_dataset
 from test_trainer import checkpoint_files, config
+from torchrl.checkpoint import Checkpoint
+
+import torchrl_pql
 from torchrl_pql.checkpoints import (
     CHECKSUMS,
     BestCheckpointRotation,
@@ -79,7 +80,7 @@ def test_torchrls_plain_checkpoint_reads_the_verified_ones(run_dir):
 @pytest.mark.parametrize("damage", ["truncated", "flipped byte", "missing"])
 def test_a_damaged_checkpoint_is_named_skipped_and_left_as_it_was(run_dir, damage, monkeypatch):
     import torchrl_pql.data as datasets
-    from torchrl_pql.trainer import load_run
+    from torchrl_pql.runs import load_run
 
     monkeypatch.setattr(datasets, "load_dataset", lambda *args, **kwargs: synthetic_dataset())
 
@@ -112,7 +113,7 @@ def test_a_damaged_checkpoint_is_named_skipped_and_left_as_it_was(run_dir, damag
 def test_the_best_checkpoint_is_verified_too(run_dir, monkeypatch):
     import torchrl_pql.data as datasets
     from torchrl_pql.checkpoints import CheckpointDamaged
-    from torchrl_pql.trainer import load_run
+    from torchrl_pql.runs import load_run
 
     monkeypatch.setattr(datasets, "load_dataset", lambda *args, **kwargs: synthetic_dataset())
 
@@ -187,3 +188,13 @@ def test_a_failed_write_leaves_nothing_behind_and_is_named(run_dir, monkeypatch)
     with pytest.raises(CheckpointWriteError, match=r"step-30 checkpoint could not be written .*No space left on device.*nothing of it was kept"):
         train(config(run_dir, steps=30), synthetic_dataset(), resume=True, log=lambda m: None)
     assert digests(run_dir / CHECKPOINTS) == before  # no stage directory, no partial checkpoint
+
+
+def test_nothing_in_the_package_unpickles_without_torch_s_weights_only_guard():
+    """Checkpoints and datasets are loaded without running code: torchrl's checkpoint loads with
+    ``weights_only=True``, numpy with ``allow_pickle=False``; no module of the package turns either off or
+    unpickles by itself."""
+    root = pathlib.Path(torchrl_pql.__file__).parent
+    unsafe = ("weights_only=False", "allow_pickle=True", "pickle.load", "pickle.loads", "torch.load(")
+    found = [f"{path.relative_to(root)}: {bad}" for path in root.rglob("*.py") for bad in unsafe if bad in path.read_text()]
+    assert not found

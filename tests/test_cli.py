@@ -7,8 +7,8 @@ import sys
 import time
 
 import pytest
-
 from helpers import create_minari_dataset
+
 from torchrl_pql.cli import main
 
 pytestmark = pytest.mark.slow  # every test here runs the console script end to end
@@ -310,8 +310,9 @@ def _mount_tmpfs(path, size: str) -> bool:
 
 def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tmp_path, capsys):
     """The run directory on a 2 MiB filesystem (a tmpfs, where the test may mount one)."""
-    from torchrl_pql.checkpoints import verify
     from test_trainer import checkpoint_files
+
+    from torchrl_pql.checkpoints import verify
 
     mount = tmp_path / "small"
     if not _mount_tmpfs(mount, "2m"):
@@ -334,14 +335,14 @@ def test_a_full_filesystem_ends_the_run_in_one_line_not_a_bus_error(data_dir, tm
 
 
 def test_resume_picks_the_newest_matching_run_that_has_a_checkpoint(tmp_path):
-    from torchrl_pql.cli import _resolve_run_dir
     from torchrl_pql.config import PQLConfig
+    from torchrl_pql.rundir import run_dir_for
 
     cfg = PQLConfig()
     older = tmp_path / "runs" / "cube-pql-seed0-20261201-100000"
     (older / "checkpoints" / "checkpoint-000000000010").mkdir(parents=True)
     (tmp_path / "runs" / "cube-pql-seed0-20261202-100000").mkdir()  # a run that failed before its first checkpoint
-    assert _resolve_run_dir(cfg, "ogbench:cube", tmp_path, resume=True) == str(older)
+    assert run_dir_for(cfg, "ogbench:cube", tmp_path, resume=True) == str(older)
 
 
 def test_a_bad_value_fails_before_the_data_naming_its_key_and_leaves_no_run_directory(data_dir, tmp_path, capsys):
@@ -513,3 +514,92 @@ def test_the_best_evaluation_is_kept_past_the_rotation_and_eval_best_reads_it(da
         assert main(["eval", str(run), "--episodes", "1", "--no-progress", *flags]) == 0
         result = json.loads(capsys.readouterr().out)
         assert (result["checkpoint"], result["step"]) == (f"checkpoint-{step:012d}", step)
+
+
+# ----------------------------------------------------------------------------- files handed over by someone else
+
+
+class _RunsCode:
+    """A pickle that would create ``marker`` when unpickled: any test in which it exists has run foreign code."""
+
+    def __init__(self, marker):
+        self.marker = pathlib.Path(marker)
+
+    def __reduce__(self):
+        return pathlib.Path.touch, (self.marker,)
+
+
+def _poison(checkpoint: pathlib.Path, marker: pathlib.Path) -> None:
+    """Replaces the loss component's payload by ``_RunsCode`` and rewrites its sha256.json to match (a tamperer's file)."""
+    import hashlib
+
+    import torch
+
+    [component] = [p for p in (checkpoint / "components").iterdir() if p.name.endswith("loss_module")]
+    torch.save({"weights": _RunsCode(marker)}, component / "state.pt")
+    data = (component / "state.pt").read_bytes()
+    (component / "sha256.json").write_text(json.dumps({"state.pt": [len(data), hashlib.sha256(data).hexdigest()]}))
+
+
+def test_a_checkpoint_that_would_run_code_is_not_loaded_and_the_older_one_is_used(data_dir, tmp_path, capsys):
+    from torchrl_pql import load_policy
+    from torchrl_pql.checkpoints import CheckpointDamaged
+
+    run, marker = tmp_path / "run", tmp_path / "ran"
+    assert main(["train", str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), "--data-dir", str(data_dir), "--run-dir",
+                 str(run), *TINY, "--steps", "4", "--checkpoint-interval", "2", "--eval-episodes", "0", "--no-compile"]) == 0
+    older, newest = sorted((run / "checkpoints").glob("checkpoint-*"))
+    _poison(newest, marker)
+    capsys.readouterr()
+    assert main(["eval", str(run), "--episodes", "1", "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert f"checkpoint {newest} holds objects other than tensors and state: not loaded; trying the previous one" in captured.err
+    assert json.loads(captured.out)["checkpoint"].endswith(older.name)
+    _poison(older, marker)
+    assert main(["eval", str(run), "--episodes", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == f"torchrl-pql: error: checkpoint {newest} holds objects other than tensors and state: not loaded (nor is any older one)"
+    with pytest.raises(CheckpointDamaged, match="holds objects other than tensors"):
+        load_policy(run)
+    assert main(["train", str(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz"), "--data-dir", str(data_dir), "--run-dir",
+                 str(run), *TINY, "--steps", "6", "--checkpoint-interval", "2", "--eval-episodes", "0", "--no-compile", "--resume"]) == 2
+    assert "holds objects other than tensors" in capsys.readouterr().err
+    assert not marker.exists()
+
+
+def test_a_dataset_with_python_objects_is_named_and_not_loaded(data_dir, tmp_path, capsys):
+    import numpy as np
+
+    source = np.load(data_dir / "ogbench" / "cube-single-play-2ep-v0.npz")
+    arrays = {key: source[key] for key in source.files}
+    arrays["observations"] = np.array([_RunsCode(tmp_path / "ran")] * len(arrays["observations"]), dtype=object)
+    path = tmp_path / "cube-single-play-handed-v0.npz"  # named as OGBench names its files
+    np.savez(path, **arrays)
+    assert main(["info", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"torchrl-pql: error: {path}: key 'observations' holds Python objects (dtype object), which are not loaded\n"
+    assert not (tmp_path / "ran").exists()
+
+
+@pytest.mark.parametrize("change,named", [
+    (lambda c: c.update(_target_="os.system"), "_target_: not known to torchrl_pql 0.1.0"),
+    (lambda c: c["loss"].update(new_option=1), "loss.new_option: not known to torchrl_pql 0.1.0"),
+    (lambda c: c["networks"].update(hidden_sizes="wide"), "networks.hidden_sizes: "),
+    (lambda c: c["trainer"].update(steps=-3), "trainer.steps must be positive, got -3"),
+])
+def test_a_run_config_this_version_cannot_read_is_one_line_naming_the_file_and_key(tiny_run, tmp_path, capsys, change, named):
+    import shutil
+
+    from torchrl_pql import load_policy
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    saved = json.loads((run / "config.json").read_text())
+    change(saved)
+    (run / "config.json").write_text(json.dumps(saved))
+    for argv in (["eval", str(run), "--episodes", "1", "--no-progress"], ["diagnose", str(run), "--batch", "8"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"torchrl-pql: error: {run / 'config.json'}: ") and named in err and err.count("\n") == 1, err
+    with pytest.raises(ValueError, match=named.replace("(", r"\(")):
+        load_policy(run)

@@ -4,7 +4,6 @@ import os
 
 import numpy as np
 import pytest
-
 from helpers import create_minari_dataset
 from test_datasets import d4rl_file, serve_d4rl  # noqa: F401  (a fixture, and D4RL's server as a stub)
 
@@ -161,3 +160,36 @@ def test_headless_mujoco_gl_names_each_backend_tried(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "nonesuch")
     with pytest.raises(RenderError, match=r"MUJOCO_GL tried: nonesuch \(No module named 'mujoco.nonesuch'\)\); install EGL"):
         headless_mujoco_gl()
+
+
+def test_submitit_requeue_signal_finds_submitit_s_own_handler():
+    """What the sweep's pre-emption checkpoint reads: the signal submitit's requeue handler is installed for
+    (through submitit's private SignalHandler: this fails if submitit renames it)."""
+    import signal
+
+    from submitit.core.job_environment import SignalHandler
+
+    from torchrl_pql._compat import submitit_requeue_signal
+
+    previous = signal.signal(signal.SIGUSR2, SignalHandler.__new__(SignalHandler).checkpoint_and_try_requeue)
+    try:
+        assert submitit_requeue_signal() == signal.SIGUSR2
+    finally:
+        signal.signal(signal.SIGUSR2, previous)
+    assert submitit_requeue_signal() is None
+
+
+def test_set_offline_fraction_sets_the_share_torchrl_samples():
+    """torchrl's buffer has no setter for its offline share (only ``anneal``); a restored one takes effect."""
+    import torch
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, OfflineToOnlineReplayBuffer, ReplayBuffer
+
+    from torchrl_pql._compat import set_offline_fraction
+
+    offline = ReplayBuffer(storage=LazyTensorStorage(10))
+    offline.extend(TensorDict({"x": torch.zeros(10)}, [10]))
+    buffer = OfflineToOnlineReplayBuffer(offline, online_storage=LazyTensorStorage(10), offline_fraction=0.5, batch_size=8)
+    buffer.extend(TensorDict({"x": torch.ones(10)}, [10]))
+    set_offline_fraction(buffer, 0.25)
+    assert buffer.offline_fraction == 0.25 and buffer.sample()["x"].sum() == 6  # 2 of 8 rows offline

@@ -3,13 +3,13 @@ Minari dataset created here, bad inputs."""
 import numpy as np
 import pytest
 import torch
-
 from helpers import CUBE, FIXTURES, MINARI_FIXTURES, copy_fixtures, create_minari_dataset, read_hdf5
+
 from torchrl_pql.data import DatasetError, load_dataset
-from torchrl_pql.data.minari import load_minari
 from torchrl_pql.data.common import normalize_actions
 from torchrl_pql.data.d4rl import unflagged_ends
 from torchrl_pql.data.generate import generate_dataset
+from torchrl_pql.data.minari import load_minari
 
 
 @pytest.fixture(scope="module")
@@ -269,15 +269,18 @@ def test_ogbench_names_resolve_like_ogbench(name, expected):
         ("antmaze-giant-explore-singletask-v0", "OGBench has no 'explore' dataset of antmaze-giant"),
         ("visual-cube-single-play-singletask-v0", "not an official OGBench state-based dataset"),
         ("cube-single-play-singletask-task6-v0", "task must be 1 to 5, got 6"),
-        ("hopper-medium-v2", "not an official OGBench state-based dataset"),
+        ("hopper-medium-v2", r"not an official OGBench state-based dataset .*\(such as ogbench:antmaze"),
+        ("cube-singel-play-singletask-task2-v0", r"\(did you mean ogbench:cube-single-play-singletask-task2-v0\?\)$"),
+        ("scene-play-singletask-task1", r"\(did you mean ogbench:scene-play-singletask-task1-v0\?\)$"),
     ],
 )
 def test_bad_ogbench_names_are_one_line(name, match):
+    """One readable line: the closest official name (the full name, not its environment), not a list of them."""
     from torchrl_pql.data.ogbench import parse_ogbench_name
 
     with pytest.raises(DatasetError, match=match) as info:
         parse_ogbench_name(name)
-    assert "\n" not in str(info.value)
+    assert "\n" not in str(info.value) and len(str(info.value)) < 200
 
 
 @pytest.mark.slow
@@ -421,7 +424,6 @@ def minari_families_made(minari_made):
     import shutil
 
     import minari
-
     from helpers import minari_datasets_path
 
     _, root = minari_made  # the same MINARI_DATASETS_PATH as the Pendulum dataset

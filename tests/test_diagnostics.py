@@ -1,8 +1,8 @@
 """The flow diagnostics: exact where they can be checked by hand."""
 import pytest
 import torch
-
 from helpers import ACT, OBS
+
 from torchrl_pql import PQLLoss, make_pql_networks
 from torchrl_pql.diagnostics import flow_diagnostics, plot, to_markdown
 

@@ -1,9 +1,9 @@
 """PQL's stepper and hooks against what torchrl 0.15 does alone (torchrl_pql/hooks.py)."""
 import pytest
-from torchrl.checkpoint import Checkpoint
-
 from helpers import synthetic_dataset
 from test_trainer import checkpoint_files, config
+from torchrl.checkpoint import Checkpoint
+
 from torchrl_pql.checkpoints import BestCheckpointRotation
 from torchrl_pql.hooks import StepEvaluatorHook
 from torchrl_pql.trainer import CHECKPOINTS, build_loss, make_trainer, train
@@ -83,8 +83,10 @@ def test_torchrls_rotation_alone_fails_on_a_truncated_newest_checkpoint(tmp_path
 
 def test_torchrls_default_step_writes_nan_into_the_parameters_where_the_stepper_stops(tmp_path):
     import math
+    import warnings
 
     import torch
+    from torchrl.trainers import OptimizerHook
 
     from torchrl_pql.update import NonFiniteError
 
@@ -96,7 +98,10 @@ def test_torchrls_default_step_writes_nan_into_the_parameters_where_the_stepper_
     assert all(torch.equal(before[k], v) for k, v in trainer.loss_module.state_dict().items())
 
     trainer = make_trainer(config(tmp_path / "torchrl", steps=2), poisoned)
-    trainer.optimization_stepper = None  # torchrl alone: its default optimizer hook
+    trainer.optimization_stepper = None  # torchrl alone: the optimizer hook its Trainer registers without a stepper
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        OptimizerHook(trainer.optimizer).register(trainer)
     trainer.train()
     params = trainer.loss_module.qvalue_network_params.flatten_keys().values()
     assert any(not torch.isfinite(p).all() for p in params)
@@ -242,7 +247,7 @@ def test_a_copy_of_the_stop_signal_is_not_an_interrupt():
 
     from torchrl.checkpoint import StopOnSignal as TorchRLStopOnSignal
 
-    from torchrl_pql.hooks import StopOnSignal
+    from torchrl_pql.signals import StopOnSignal
 
     with pytest.raises(KeyboardInterrupt, match="twice"), TorchRLStopOnSignal():
         os.kill(os.getpid(), signal.SIGTERM)
@@ -266,7 +271,7 @@ def test_a_stop_asked_of_the_outer_handler_carries_into_a_nested_one():
     import os
     import signal
 
-    from torchrl_pql.hooks import StopOnSignal
+    from torchrl_pql.signals import StopOnSignal
 
     with StopOnSignal() as outer:
         os.kill(os.getpid(), signal.SIGTERM)

@@ -1,4 +1,4 @@
-"""The package reads top-down: cli -> (sweep, diagnostics) -> trainer -> (hooks, online, video,
+"""The package reads top-down: cli -> (sweep, diagnostics) -> runs -> trainer -> (hooks, online, video,
 evaluate, loss, data, ...), and no module imports one at its own layer or above, at the top of
 the file or inside a function."""
 import ast
@@ -7,6 +7,7 @@ import pathlib
 import torchrl_pql
 
 LAYERS = [
+    {"options", "extras", "signals", "process"},
     {"_compat", "checkpoints", "jacobian", "time_sampler", "networks", "update", "presets", "report", "data.common"},
     {"data.ogbench", "data.minari", "data.d4rl", "loss"},
     {"data", "data.generate", "config"},
@@ -14,6 +15,7 @@ LAYERS = [
     {"video", "online"},
     {"hooks"},
     {"trainer"},
+    {"runs"},
     {"diagnostics", "sweep"},
     {"study"},
     {"cli"},
@@ -55,3 +57,75 @@ def test_no_module_imports_its_own_layer_or_above():
             if base != name and not base.startswith(name + ".") and LAYER[base] >= layer:
                 upward.append(f"{name} imports {imported}")
     assert not upward
+
+
+# ----------------------------------------------------------------------------- the core stands alone
+
+CORE = "from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, VARIANTS, make_pql_networks, make_update"
+TORCHRL = "import torchrl, torchrl.objectives, torchrl.modules, torchrl.data"
+APPLICATION = {"gymnasium", "ogbench", "minari", "h5py", "hydra", "omegaconf", "submitit", "rliable", "pandas", "matplotlib",
+               "wandb", "imageio", "gymnasium_robotics", "scipy"}
+
+
+def loaded(code: str) -> set[str]:
+    """The modules a fresh interpreter has after ``code``."""
+    import json
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", f"{code}; import sys, json; print(json.dumps(sorted(sys.modules)))"],
+                         capture_output=True, text=True, check=True).stdout
+    return set(json.loads(out.splitlines()[-1]))
+
+
+def test_the_core_imports_nothing_beyond_torchrl():
+    """``import torchrl_pql`` and its core names load what torchrl (with its objectives, modules and data)
+    loads itself, and of torchrl_pql only the core's modules."""
+    torchrl = loaded(TORCHRL)
+    core = loaded(f"{TORCHRL}; import torchrl_pql; {CORE}")
+    tops = {m.split(".")[0] for m in core - torchrl}
+    assert tops == {"torchrl_pql"}, tops
+    assert not {m.split(".")[0] for m in core} & APPLICATION
+    ours = {m.removeprefix("torchrl_pql.") for m in core if m.startswith("torchrl_pql.")}
+    assert ours == {"options", "jacobian", "time_sampler", "networks", "loss", "update"}
+    assert "torch" not in loaded("import torchrl_pql")  # the CLI's --help starts from here
+
+
+def test_importing_the_core_changes_no_registry_of_torchrl():
+    """The ``ogbench:`` prefix is added by ``torchrl_pql.data``, where data is asked for, not by the core."""
+    import subprocess
+    import sys
+
+    probe = ("from torchrl.data.datasets import load_dataset\n"
+             "try:\n    load_dataset('ogbench:cube-single-play-v0', data_dir='/nonexistent')\n"
+             "except ValueError as e:\n    print('unknown' if 'Unknown dataset source' in str(e) else 'known')\n"
+             "except Exception:\n    print('known')\n")
+    def answer(imports):
+        return subprocess.run([sys.executable, "-c", f"{imports}\n{probe}"], capture_output=True, text=True, check=True).stdout.split()[-1]
+    assert answer(f"import torchrl_pql; {CORE}") == "unknown"
+    assert answer("import torchrl_pql.data") == "known"
+
+
+def test_setup_cfg_extras_are_the_extras_module():
+    """setup.cfg's extras are extras.EXTRAS, ``all`` is their union, ``test`` holds ``all``; the core requires
+    torch, torchrl, tensordict and numpy only."""
+    import configparser
+    import re
+
+    from torchrl_pql.extras import EVERYTHING, EXTRAS
+
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT.parent / "setup.cfg")
+
+    def requirements(text):
+        return {line.strip() for line in text.splitlines() if line.strip() and not line.strip().startswith("#")}
+
+    def names(reqs):
+        return {re.split(r"[\[<>=!]", r)[0] for r in reqs}
+
+    assert names(requirements(cfg["options"]["install_requires"])) == {"torch", "torchrl", "tensordict", "numpy"}
+    extras = {k: requirements(v) for k, v in cfg["options.extras_require"].items()}
+    assert {k: extras[k] for k in EXTRAS} == {k: set(v.values()) for k, v in EXTRAS.items()}
+    union = set().union(*(set(v.values()) for v in EXTRAS.values()))
+    assert extras[EVERYTHING] == union
+    assert names(union) <= names(extras["test"])

@@ -1,10 +1,11 @@
 import pytest
 import torch
+from helpers import ACT, OBS, make_batch
+from helpers import BATCH as BATCH_ROWS
 from tensordict import TensorDict
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from helpers import ACT, BATCH as BATCH_ROWS, OBS, make_batch
-from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, VARIANTS, make_pql_networks
+from torchrl_pql import VARIANTS, BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
 
 
 def make_loss(networks, **kwargs):

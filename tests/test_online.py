@@ -6,10 +6,10 @@ import signal
 
 import pytest
 import torch
-from torchrl.checkpoint import Checkpoint
-
 from helpers import CUBE, copy_fixtures
 from test_trainer import checkpoint_files, config
+from torchrl.checkpoint import Checkpoint
+
 from torchrl_pql.data import load_dataset
 from torchrl_pql.online import make_replay_buffer
 from torchrl_pql.trainer import Interrupted, make_trainer, train
@@ -195,6 +195,7 @@ def test_a_minari_datasets_recovered_environment_acts_in_its_own_bounds(tmp_path
     import math
 
     from helpers import create_minari_dataset
+
     from torchrl_pql.data.minari import load_minari
     from torchrl_pql.evaluate import make_torchrl_env
 

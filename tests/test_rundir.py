@@ -3,9 +3,9 @@ import json
 import os
 
 import pytest
-
 from helpers import synthetic_dataset
 from test_trainer import config
+
 from torchrl_pql.checkpoints import ResumeMismatch
 from torchrl_pql.config import leaves, to_dict
 from torchrl_pql.rundir import LOCK, RunDirBusy, RunExists, check_resume, hold

@@ -13,8 +13,8 @@ import pytest
 import submitit
 
 from torchrl_pql import study
-from torchrl_pql.cli import main
 from torchrl_pql.checkpoints import ResumeMismatch
+from torchrl_pql.cli import main
 from torchrl_pql.sweep import Run, Sweep, SweepJob, make_runs, parse_grid, submit, train_run
 
 TINY = ("networks.hidden_sizes=[16]", "data.batch_size=32", "logger.interval=2", "trainer.threads=1")
@@ -59,14 +59,15 @@ def test_requeue_resubmits_the_same_runs(tmp_path, monkeypatch, capsys):
     job with the same arguments, pickled for the requeued job, which runs it. Run there: the run
     that had finished is read, not retrained; the one cut off after its step-2 checkpoint resumes
     there and trains to the end. (Tiny runs on a synthetic dataset: the loader is stubbed.)"""
+    from helpers import synthetic_dataset
     from submitit.helpers import DelayedSubmission
 
+    import torchrl_pql.runs as runs
     import torchrl_pql.trainer as trainer
-    from helpers import synthetic_dataset
     from torchrl_pql.config import PQLConfig, apply
 
     data = synthetic_dataset()
-    monkeypatch.setattr(trainer, "configure_and_load", lambda dataset, overrides, data_dir=None: (
+    monkeypatch.setattr(runs, "configure_and_load", lambda dataset, overrides, data_dir=None: (
         apply(PQLConfig(), {"data.dataset": "synthetic"}, list(overrides)), data))
     real_train, trained = trainer.train, []
 
@@ -105,15 +106,16 @@ def test_a_preemption_signal_checkpoints_the_run_before_submitit_requeues(tmp_pa
     import os
     import signal
 
-    from submitit.core.job_environment import SignalHandler
-
-    import torchrl_pql.trainer as trainer
     from helpers import synthetic_dataset
+    from submitit.core.job_environment import SignalHandler
     from test_trainer import load_latest_checkpoint
+
+    import torchrl_pql.runs as runs
+    import torchrl_pql.trainer as trainer
     from torchrl_pql.config import PQLConfig, apply
 
     data = synthetic_dataset()
-    monkeypatch.setattr(trainer, "configure_and_load", lambda dataset, overrides, data_dir=None: (
+    monkeypatch.setattr(runs, "configure_and_load", lambda dataset, overrides, data_dir=None: (
         apply(PQLConfig(), {"data.dataset": "synthetic"}, list(overrides)), data))
     real_make_trainer = trainer.make_trainer
 
@@ -365,7 +367,7 @@ def test_a_signal_outside_training_lets_the_run_finish_and_starts_no_other(tmp_p
     import signal
 
     from torchrl_pql import sweep as sweep_module
-    from torchrl_pql.hooks import Interrupted
+    from torchrl_pql.signals import Interrupted
 
     trained = []
 
@@ -432,10 +434,10 @@ def test_a_local_sweep_returns_once_its_controllers_have_exited():
 
 
 def test_after_a_signal_a_sweep_reports_stopped_jobs_as_stopped_and_failed_ones_as_failures():
-    from torchrl_pql.hooks import Interrupted
+    from torchrl_pql.signals import Interrupted
     from torchrl_pql.sweep import wait
 
-    stopped = "Traceback ...\ntorchrl_pql.hooks.Interrupted: SIGTERM at step 7; checkpoint c-7\n"
+    stopped = "Traceback ...\ntorchrl_pql.signals.Interrupted: SIGTERM at step 7; checkpoint c-7\n"
     with pytest.raises(Interrupted, match=r"SIGTERM: 2 job\(s\) stopped \(job 1: SIGTERM at step 7; checkpoint c-7; job 3: .*\), 1 had finished"):
         wait([EndedJob("1", stopped, signal_here=True), EndedJob("2", None), EndedJob("3", stopped)])
     crash = "Traceback ...\ntorchrl_pql.update.NonFiniteError: loss_qvalue is NaN at step 5\n"

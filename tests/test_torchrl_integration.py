@@ -1,13 +1,13 @@
 """PQLLoss inside TorchRL's own machinery: replay buffers, FQLTrainer, Hydra configs."""
 import pytest
 import torch
+from helpers import ACT, CUBE, FIXTURES, OBS, make_batch
 from hydra import compose, initialize
 from hydra.utils import instantiate
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SoftUpdate
 from torchrl.trainers.algorithms import FQLTrainer
 
-from helpers import ACT, CUBE, FIXTURES, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
 from torchrl_pql.config import PQLLossConfig, make_pql_loss
 
@@ -132,9 +132,9 @@ def test_torchrl_registry_and_fql_trainer_train_pql(tmp_path):
     # FQLTrainer; of torchrl_pql only the import (which registers "ogbench") and PQLLoss.
     import shutil
 
+    from tensordict.nn import TensorDictModule
     from torchrl.data.datasets import load_dataset
     from torchrl.modules import MLP, FlowMatchingPolicy, OneStepPolicy
-    from tensordict.nn import TensorDictModule
 
     import torchrl_pql
 

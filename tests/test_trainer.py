@@ -10,13 +10,11 @@ import time
 
 import pytest
 import torch
-
 from helpers import synthetic_dataset
 from torchrl.checkpoint import Checkpoint
 
 from torchrl_pql.config import PQLConfig, apply, leaves
-from torchrl_pql.trainer import CHECKPOINTS, Interrupted, NonFiniteError, restore_latest, train, make_trainer, BestCheckpointRotation
-
+from torchrl_pql.trainer import CHECKPOINTS, BestCheckpointRotation, Interrupted, NonFiniteError, make_trainer, restore_latest, train
 
 # the short names users type as flags (steps, lr, compile, ...) -> dotted config paths
 SHORT = {(f.metadata["flag"] or f.name).replace("-", "_"): path for path, f in leaves()}
@@ -41,6 +39,7 @@ def load_latest_checkpoint(run_dir, log=print):
     import json
 
     from helpers import synthetic_dataset
+
     from torchrl_pql.config import from_dict
     from torchrl_pql.trainer import build_loss
 
@@ -183,7 +182,7 @@ def test_signals_write_a_checkpoint(tmp_path, sig):
 def test_a_stop_asked_before_training_stops_it_before_its_first_step(tmp_path):
     """A sweep's job handles signals around its runs (sweep.SweepJob); one that came while a run
     loaded its data stops the run's trainer at once, with a checkpoint, not after its budget."""
-    from torchrl_pql.hooks import StopOnSignal
+    from torchrl_pql.signals import StopOnSignal
 
     with StopOnSignal():
         os.kill(os.getpid(), signal.SIGTERM)
@@ -273,7 +272,7 @@ def break_the_third_gradient_norm(monkeypatch) -> dict:
 def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
     train(config(tmp_path, steps=10), synthetic_dataset())
     before = load_latest_checkpoint(tmp_path)["loss"]
-    calls = break_the_third_gradient_norm(monkeypatch)
+    break_the_third_gradient_norm(monkeypatch)
     with pytest.raises(NonFiniteError, match=r"step 13: 'gradient norm' is \[inf\]"):
         train(config(tmp_path, steps=20), synthetic_dataset(), resume=True)
     after = load_latest_checkpoint(tmp_path)
@@ -324,7 +323,7 @@ def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
     # torch's threads copy the setting when they start: set first, it covers all of them.
     code = (
         "import torch\n"
-        "from torchrl_pql.trainer import denormal_flush_coverage, flush_denormals\n"
+        "from torchrl_pql.process import denormal_flush_coverage, flush_denormals\n"
         "torch.set_num_threads(2)\n"
         "flush_denormals()\n"
         "print(denormal_flush_coverage())\n"
@@ -334,10 +333,10 @@ def test_denormals_are_flushed_on_every_thread_when_set_first(tmp_path):
 
 
 def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
-    import torchrl_pql.trainer as train_module
+    import torchrl_pql.process as process
 
     calls = []
-    monkeypatch.setattr(train_module, "flush_denormals", lambda: calls.append(1) or 1.0)
+    monkeypatch.setattr(process, "flush_denormals", lambda: calls.append(1) or 1.0)
     train(config(tmp_path / "on", steps=2), synthetic_dataset())
     assert calls == [1]
     train(config(tmp_path / "off", steps=2, flush_denormal=False), synthetic_dataset())
@@ -346,7 +345,7 @@ def test_training_flushes_denormals_unless_told_not_to(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(not torch.set_flush_denormal(False), reason="this CPU cannot flush denormals")
 def test_training_restores_the_callers_denormal_setting(tmp_path):
-    from torchrl_pql.trainer import denormals_flushed
+    from torchrl_pql.process import denormals_flushed
 
     torch.set_flush_denormal(False)
     train(config(tmp_path, steps=2), synthetic_dataset())

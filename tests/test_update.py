@@ -2,12 +2,11 @@ import math
 
 import pytest
 import torch
+from helpers import ACT, OBS, make_batch
 from torchrl.objectives import FQLLoss, SoftUpdate
 
-from helpers import ACT, OBS, make_batch
 from torchrl_pql import PQLLoss, make_pql_networks
-from torchrl_pql.update import NonFiniteError
-from torchrl_pql.update import make_update
+from torchrl_pql.update import NonFiniteError, make_update
 
 
 def build(seed=0, hidden=(32, 32), fused=True, loss_cls=PQLLoss):
@@ -101,7 +100,7 @@ def test_an_infinite_gradient_norm_is_named(monkeypatch):
         update.check()
 
 
-def test_warm_up_leaves_no_trace():
+def test_precompile_leaves_no_trace():
     batch = make_batch()
     loss, optimizer, target = build()
     update = make_update(loss, optimizer, target, compile=False)
@@ -109,7 +108,7 @@ def test_warm_up_leaves_no_trace():
     update.start_at(7)
     torch.manual_seed(3)
     rng = torch.get_rng_state()
-    assert update.warm_up(batch, calls=3) is None
+    assert update.precompile(batch, calls=3) is None
     assert int(update.step) == 7 and int(update.first_bad_step) == 0
     update.start_at(0)
     assert torch.equal(torch.get_rng_state(), rng)

@@ -1,16 +1,16 @@
 """Every patch of third-party behaviour, in one place.
 
-Each one is applied only where the behaviour it mends is there (a feature check), names the
-upstream change it waits for, and has a test in ``tests/test_compat.py`` that fails when the
-patch stops working or stops being needed.
+Each one is applied only where the behaviour it mends is there (a feature check), names the upstream change it waits
+for, and has a test in ``tests/test_compat.py`` that fails when the patch stops working or stops being needed.
 
 - :func:`import_gymnasium_robotics`: gymnasium-robotics' joint helpers and MuJoCo >= 3.12's enums;
 - :func:`repair_minari_storage`: torchrl 0.15's ``MinariExperienceReplay`` stores zeros;
-- :class:`CheckedD4RLExperienceReplay`: torchrl's D4RL reader has no hook before it processes a
-  file's contents (we check them there);
+- :class:`CheckedD4RLExperienceReplay`: torchrl's D4RL reader has no hook on a file's contents before it processes them;
 - :func:`environment_restored`: torchrl's D4RL download leaves ``D4RL_DATASET_DIR`` set;
 - :func:`quiet_hub_retries`: huggingface_hub warns on every retry of a failed download;
-- :func:`headless_mujoco_gl`: MuJoCo picks its OpenGL backend once, when first imported.
+- :func:`headless_mujoco_gl`: MuJoCo picks its OpenGL backend once, when first imported;
+- :func:`submitit_requeue_signal`: submitit says nowhere public which signal requeues a job;
+- :func:`set_offline_fraction`: torchrl's offline/online buffer has no setter for its offline share.
 """
 from __future__ import annotations
 
@@ -27,8 +27,7 @@ from torchrl.data.datasets import D4RLExperienceReplay
 
 
 class _IntJointTypes(types.ModuleType):
-    """MuJoCo as gymnasium-robotics' joint helpers mean it: every attribute is MuJoCo's,
-    except that the joint types in ``mjtJoint`` are plain ints."""
+    """MuJoCo as gymnasium-robotics' joint helpers mean it: MuJoCo's attributes, ``mjtJoint``'s joint types plain ints."""
 
     def __init__(self, mujoco):
         super().__init__(mujoco.__name__)
@@ -42,12 +41,11 @@ class _IntJointTypes(types.ModuleType):
 def import_gymnasium_robotics():
     """Imports gymnasium-robotics, which registers D4RL's Adroit, Kitchen and AntMaze environments.
 
-    Upstream: a gymnasium-robotics release after 1.4.2 that compares ints. From MuJoCo 3.12 on
-    (pybind11 3.1), ``mjtJoint.mjJNT_HINGE == numpy.int32(3)`` is False, so the joint helpers of
-    gymnasium-robotics 1.4.2 (``assert joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``) reject every
-    hinge and slide joint and ``FrankaKitchen-v1`` cannot reset. Where MuJoCo has that behaviour,
-    the helpers' module sees the joint types as plain ints, the comparison they mean; nothing
-    else changes.
+    Upstream: a gymnasium-robotics release after 1.4.2 that compares ints. From MuJoCo 3.12 on (pybind11 3.1),
+    ``mjtJoint.mjJNT_HINGE == numpy.int32(3)`` is False, so the joint helpers of gymnasium-robotics 1.4.2
+    (``assert joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``) reject every hinge and slide joint and ``FrankaKitchen-v1``
+    cannot reset. Where MuJoCo has that behaviour, the helpers' module sees the joint types as plain ints, the
+    comparison they mean; nothing else changes.
     """
     import gymnasium_robotics
     import mujoco
@@ -60,13 +58,11 @@ def import_gymnasium_robotics():
 
 
 def repair_minari_storage(replay, expected: dict) -> TensorDict | None:
-    """The transitions of torchrl's ``MinariExperienceReplay`` ``replay``, written from Minari's
-    own arrays ``expected`` (TorchRL's keys -> arrays) where its storage differs from them; ``None``
-    if they still differ after the write.
+    """The transitions of torchrl's ``MinariExperienceReplay`` ``replay``, written from Minari's own arrays ``expected``
+    (TorchRL's keys -> arrays) where its storage differs from them; ``None`` if they still differ after the write.
 
-    torchrl 0.15 memory-maps an empty copy of the data it read, so every value is zero.
-    Upstream: a torchrl release whose ``MinariExperienceReplay`` keeps the values. Where the
-    storage is right (a fixed torchrl) nothing is written.
+    torchrl 0.15 memory-maps an empty copy of the data it read, so every value is zero. Upstream: a torchrl release
+    whose ``MinariExperienceReplay`` keeps the values. Where the storage is right (a fixed torchrl) nothing is written.
     """
     def matches(td) -> bool:
         return all(np.array_equal(td.get(k).numpy().astype(v.dtype).reshape(v.shape), v) for k, v in expected.items())
@@ -84,12 +80,10 @@ def repair_minari_storage(replay, expected: dict) -> TensorDict | None:
 
 
 class CheckedD4RLExperienceReplay(D4RLExperienceReplay):
-    """torchrl's ``D4RLExperienceReplay``, with ``check`` called on the downloaded file's contents
-    before torchrl processes them.
+    """torchrl's ``D4RLExperienceReplay``, calling ``check`` on the downloaded file's contents before it processes them.
 
-    The one place torchrl hands them over is its private ``_process_data_from_env``; if a torchrl
-    release renames it, this class refuses to be made rather than skip the check. Upstream: a
-    public hook (or validation) on the raw file.
+    The one place torchrl hands them over is its private ``_process_data_from_env``; if a torchrl release renames it,
+    this class refuses to be made rather than skip the check. Upstream: a public hook (or validation) on the raw file.
     """
 
     def __init__(self, dataset_id: str, *, check: Callable[[TensorDict], None], **kwargs) -> None:
@@ -106,9 +100,8 @@ class CheckedD4RLExperienceReplay(D4RLExperienceReplay):
 
 @contextlib.contextmanager
 def environment_restored(*names: str):
-    """Leaves the environment variables ``names`` as they were before the block. torchrl's D4RL
-    download sets ``D4RL_DATASET_DIR`` to its temporary directory and never restores it.
-    Upstream: a torchrl release that restores it."""
+    """Leaves the environment variables ``names`` as they were before the block: torchrl's D4RL download sets
+    ``D4RL_DATASET_DIR`` to its temporary directory and never restores it (upstream: a torchrl release that does)."""
     previous = {name: os.environ.get(name) for name in names}
     try:
         yield
@@ -122,8 +115,8 @@ def environment_restored(*names: str):
 
 @contextlib.contextmanager
 def quiet_hub_retries():
-    """huggingface_hub (Minari's remote client) at error level for the block: it warns on every
-    retry of a failed download, before our one-line error. Upstream: none (its choice)."""
+    """huggingface_hub (Minari's remote client) at error level for the block: it warns on every retry of a failed
+    download, before our one-line error. Upstream: none (its choice)."""
     from huggingface_hub.utils import logging as hub_logging
 
     level = hub_logging.get_verbosity()
@@ -142,12 +135,11 @@ class RenderError(RuntimeError):
 
 
 def headless_mujoco_gl() -> str:
-    """Makes ``mujoco.Renderer`` draw through a backend that works here: ``MUJOCO_GL``'s if set,
-    else the first of :data:`GL_BACKENDS` that creates a context; returns its name. MuJoCo reads
-    ``MUJOCO_GL`` once, at its first import (made by torchrl_pql's own imports, with none set: GLFW,
-    which needs a display), so the context class is set on its ``gl_context`` module, which
-    ``Renderer`` reads when built. Raises :class:`RenderError` naming each value tried and why it failed.
-    Upstream: none (MuJoCo's choice); the patch checks that ``gl_context.GLContext`` is still there."""
+    """Makes ``mujoco.Renderer`` draw through a backend that works here: ``MUJOCO_GL``'s if set, else the first of
+    :data:`GL_BACKENDS` that creates a context; returns its name. MuJoCo reads ``MUJOCO_GL`` once, at its first import
+    (made by torchrl_pql's own imports, with none set: GLFW, which needs a display), so the context class is set on its
+    ``gl_context`` module, which ``Renderer`` reads when built. Raises :class:`RenderError` naming each value tried and
+    why it failed. Upstream: none (MuJoCo's choice); the patch checks that ``gl_context.GLContext`` is still there."""
     from mujoco.rendering.classic import gl_context
 
     platform = os.environ.get("PYOPENGL_PLATFORM")
@@ -168,3 +160,25 @@ def headless_mujoco_gl() -> str:
         return name
     raise RenderError(f"cannot render: no MuJoCo OpenGL backend works here (MUJOCO_GL tried: {'; '.join(tried)}); "
                        "install EGL (libegl1) or OSMesa (libosmesa6), or set MUJOCO_GL to one that works")
+
+
+def submitit_requeue_signal():
+    """The signal that submitit's requeue handler is installed for in this process (in a submitit job's task:
+    SIGUSR2 unless ``SUBMITIT_PREEMPT_SIGNAL`` says otherwise), or None. Upstream: submitit has no public way to
+    ask; this reads its private ``SignalHandler``, and finds none where that class is gone."""
+    import signal
+
+    handler_class = getattr(importlib.import_module("submitit.core.job_environment"), "SignalHandler", None)
+    requeue = getattr(handler_class, "checkpoint_and_try_requeue", None)
+    for number in signal.valid_signals():
+        if requeue is not None and getattr(signal.getsignal(number), "__func__", None) is requeue:
+            return signal.Signals(number)
+    return None
+
+
+def set_offline_fraction(buffer, fraction: float) -> None:
+    """Sets an ``OfflineToOnlineReplayBuffer``'s current offline share (a restored checkpoint's). Upstream: torchrl
+    0.15 changes it only by ``anneal``; a setter, or the share in the buffer's own state, would remove this."""
+    if not hasattr(buffer, "_offline_fraction"):
+        raise RuntimeError("torchrl's OfflineToOnlineReplayBuffer keeps no _offline_fraction: update _compat.set_offline_fraction")
+    buffer._offline_fraction = fraction

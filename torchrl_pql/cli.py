@@ -10,28 +10,21 @@
     torchrl-pql diagnose RUN_DIR [RUN_DIR ...] --out flow
     torchrl-pql sweep DATASET --variants pql fql --seeds 0 1 2 trainer.steps=40000 --cluster slurm --partition gpu
 
-The ``train`` flags are generated from ``torchrl_pql.config``: one ``--flag`` per
-field (its help and choices come from the field), and any field by its dotted
-path as a Hydra-style ``key=value`` override.
-"""
+The ``train`` flags are generated from ``torchrl_pql.config``: one ``--flag`` per field (its help and choices come
+from the field), and any field by its dotted path as a Hydra-style ``key=value`` override."""
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import json
 import pathlib
 import sys
 
-from omegaconf import OmegaConf
-
-from torchrl_pql._compat import RenderError
-from torchrl_pql.config import PQLConfig, leaves
-from torchrl_pql.data import DatasetError, default_data_dir, load_dataset
-from torchrl_pql.data.generate import DEFAULT_EPISODES, ENVS, dataset_filename, generate_dataset
+from torchrl_pql import __version__
+from torchrl_pql.options import CLUSTERS, EVAL_EPISODES, EVAL_SEED, GENERATED_ENVS, GENERATED_EPISODES, SWEEP_VARIANTS, leaves
 from torchrl_pql.presets import EMBEDDED_DEFAULT, EMBEDDED_ENV, EMBEDDED_EPISODES
-from torchrl_pql.rundir import slug
-from torchrl_pql.sweep import CLUSTERS
+
+# Only the standard library and torch-free modules above: --help is answered before torch is imported.
 
 
 class CLIError(Exception):
@@ -39,14 +32,19 @@ class CLIError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse without abbreviations (``--step`` is not ``--steps``), whose errors are two lines:
-    the error, with the closest option for an unknown one, and where the options are listed
-    (argparse prints the whole usage first, 45 lines for ``train``)."""
+    """argparse without abbreviations (``--step`` is not ``--steps``), whose errors are two lines instead of the whole
+    usage first: the error, with the closest option for an unknown one, and where the options are listed."""
 
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("allow_abbrev", False)
         kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
         super().__init__(*args, **kwargs)
+        self.commands: dict[str, argparse.ArgumentParser] = {}  # name -> subcommand parser, for its errors
+
+    def add_subparsers(self, **kwargs):
+        action = super().add_subparsers(**kwargs)
+        self.commands = action.choices
+        return action
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}{self.suggestion(message)}\n{self.prog} --help lists the options\n")
@@ -68,7 +66,6 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
         flags = ["--" + (f.metadata["flag"] or f.name.replace("_", "-")), *("--" + alias for alias in f.metadata["aliases"])]
         default = f.default if f.default_factory is dataclasses.MISSING else f.default_factory()
         shown = " ".join(map(str, default)) if isinstance(default, list) else default
-        # unset flags stay absent (SUPPRESS) so that presets fill them; the help shows the config's default
         kwargs = {"default": argparse.SUPPRESS, "dest": path,
                   "help": f"{f.metadata['help']} [{path}; default {shown}]".replace("%", "%%")}
         if isinstance(f.default, bool):
@@ -81,24 +78,21 @@ def _add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from torchrl_pql import __version__
-
     parser = Parser(prog="torchrl-pql", description="PQL for TorchRL: train, evaluate, generate data.")
     parser.add_argument("--version", action="version", version=f"torchrl-pql {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
-    parser.commands = commands.choices  # name -> subcommand parser, for errors that name a subcommand's options
 
     train = commands.add_parser("train", help="train a variant on an offline dataset")
-    train.add_argument("dataset", nargs="?", help="ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path (default: the embedded default); "
-                       "then any key=value overrides of the config")
+    train.add_argument("dataset", nargs="?", help="ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path "
+                       "(default: the embedded default); then any key=value overrides of the config")
     train.add_argument("--resume", action="store_true", help="continue the newest matching run (or --run-dir)")
     train.add_argument("--no-preset", action="store_true", help="ignore the per-task presets")
     _add_config_arguments(train)
 
     evaluate = commands.add_parser("eval", help="evaluate a run's newest (or best) checkpoint")
     evaluate.add_argument("run_dir")
-    evaluate.add_argument("--episodes", type=int, default=50, help="evaluation episodes (0: none, with --video)")
-    evaluate.add_argument("--seed", type=int, default=12345, help="seed of the evaluation environment")
+    evaluate.add_argument("--episodes", type=int, default=EVAL_EPISODES, help="evaluation episodes (0: none, with --video)")
+    evaluate.add_argument("--seed", type=int, default=EVAL_SEED, help="seed of the evaluation environment")
     evaluate.add_argument("--best", action="store_true", help="the checkpoint with the best evaluation instead of the newest")
     evaluate.add_argument("--data-dir", help="where the run's dataset is (default: the run's own)")
     evaluate.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -109,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--video-size", type=int, default=160, help="frame width and height in pixels (with --video)")
 
     generate = commands.add_parser("generate", help="regenerate an OGBench manipulation play dataset")
-    generate.add_argument("env", choices=ENVS)
-    generate.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="training episodes (plus 10%% validation)")
+    generate.add_argument("env", choices=GENERATED_ENVS)
+    generate.add_argument("--episodes", type=int, default=GENERATED_EPISODES, help="training episodes (plus 10%% validation)")
     generate.add_argument("--seed", type=int, default=0, help="seed of the data-collecting noise")
     generate.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     generate.add_argument("--data-dir", help="dataset cache (default: $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
@@ -119,14 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     sweep = commands.add_parser("sweep", help="datasets x variants x seeds x a grid, through submitit (SLURM or local)")
     sweep.add_argument("datasets", nargs="+", help="dataset names as for train; then any key=value overrides for every run")
-    sweep.add_argument("--variants", nargs="+", default=["pql", "no_pde", "uniform_time", "fql"],
+    sweep.add_argument("--variants", nargs="+", default=list(SWEEP_VARIANTS),
                        help="variants, each optionally with overrides: pql+loss.jacobian_regularizer.weight=0.003")
     sweep.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds of every variant")
     sweep.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
                        help="a hyperparameter axis, repeatable (every combination runs)")
     sweep.add_argument("--sweep-dir", help="runs, results and submitit logs (default: <data-dir>/sweeps/sweep)")
     sweep.add_argument("--results-dir", help="per-run result files (default: <sweep-dir>/results)")
-    sweep.add_argument("--final-episodes", type=int, default=50, help="episodes of each run's final evaluation (0: none)")
+    sweep.add_argument("--final-episodes", type=int, default=EVAL_EPISODES, help="episodes of each run's final evaluation (0: none)")
     sweep.add_argument("--cluster", choices=CLUSTERS, default="local", help="slurm: one array job per run; local: processes; debug: here")
     sweep.add_argument("--parallel", type=int, default=1, help="local: runs at once (threads split between them)")
     sweep.add_argument("--partition", help="slurm partition")
@@ -153,27 +147,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _data_dir(value: str | None) -> pathlib.Path:
+    from torchrl_pql.data import default_data_dir
+
     path = pathlib.Path(value).expanduser() if value else default_data_dir()
     if path.exists() and not path.is_dir():
         raise CLIError(f"data directory {path} is not a directory")
     return path
 
 
-def _resolve_run_dir(cfg: PQLConfig, dataset_name: str, data_dir: pathlib.Path, resume: bool) -> str:
-    if cfg.trainer.run_dir:
-        return cfg.trainer.run_dir
-    prefix = f"{slug(dataset_name.split(':', 1)[-1])}-{cfg.loss.variant}-seed{cfg.trainer.seed}"
-    runs = data_dir / "runs"
-    if resume:  # the newest of the matching runs that has a checkpoint (a run that failed before one is no run)
-        previous = [p for p in sorted(runs.glob(prefix + "-2*")) if any((p / "checkpoints").glob("checkpoint-*"))]
-        if previous:
-            return str(previous[-1])
-    return str(runs / f"{prefix}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
-
-
 def cmd_train(args, overrides: list[str]) -> int:
+    from omegaconf import OmegaConf
+
+    from torchrl_pql.data.generate import dataset_filename, generate_dataset
     from torchrl_pql.report import plot_curves, summary_table
-    from torchrl_pql.trainer import configure, load_data, train
+    from torchrl_pql.rundir import run_dir_for
+    from torchrl_pql.runs import configure, load_data
+    from torchrl_pql.trainer import train
 
     values = {path: getattr(args, path) for path, _ in leaves() if hasattr(args, path)}
     named = [o for o in overrides if o.partition("=")[0] == "data.dataset"]  # the dataset as an override, parsed
@@ -187,7 +176,7 @@ def cmd_train(args, overrides: list[str]) -> int:
         cfg.data.dataset = str(made.expanduser().resolve())
     dataset = load_data(cfg, data_dir)
     print(dataset.summary(), flush=True)
-    cfg.trainer.run_dir = _resolve_run_dir(cfg, dataset.name, data_dir, args.resume)
+    cfg.trainer.run_dir = run_dir_for(cfg, dataset.name, data_dir, resume=args.resume)
     print(f"run directory {cfg.trainer.run_dir}", flush=True)
     metrics = train(cfg, dataset, resume=args.resume)
     plot = plot_curves(metrics, pathlib.Path(cfg.trainer.run_dir) / "curves.png")
@@ -197,7 +186,7 @@ def cmd_train(args, overrides: list[str]) -> int:
 
 
 def cmd_eval(args) -> int:
-    from torchrl_pql.trainer import evaluate_run
+    from torchrl_pql.runs import evaluate_run
 
     run_dir = pathlib.Path(args.run_dir)
     data_dir = _data_dir(args.data_dir) if args.data_dir else None
@@ -212,6 +201,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_generate(args) -> int:
+    from torchrl_pql.data.generate import generate_dataset
     from torchrl_pql.data.ogbench import validation_path
 
     path = generate_dataset(args.env, _data_dir(args.data_dir) / "ogbench", episodes=args.episodes, seed=args.seed,
@@ -269,6 +259,8 @@ def cmd_diagnose(args) -> int:
 
 
 def cmd_info(args) -> int:
+    from torchrl_pql.data import load_dataset
+
     print(load_dataset(args.dataset, data_dir=_data_dir(args.data_dir), task=args.task).summary())
     return 0
 
@@ -291,32 +283,47 @@ def _split_overrides(parser, args, extra: list[str]) -> list[str]:
 
 
 def quiet_third_party() -> None:
-    """The command's output is its own: these third-party notices say nothing a user can act on.
-
-    - GLFW's "DISPLAY environment variable is missing" (MuJoCo probes a windowing backend; nothing
-      here draws to a window);
-    - gymnasium's "Box low's/high's precision lowered" (OGBench declares float64 bounds; torchrl
-      casts to float32, the dtype the policy acts in);
-    - torchrl's "Nested TransformedEnvs are automatically unwrapped" (its collector wraps the
-      evaluation env to count steps);
-    - torchrl's INFO lines (storage initialisation).
-    """
+    """The command's output is its own: no third-party notice a user cannot act on (GLFW's missing DISPLAY, nothing
+    here draws to a window; gymnasium's float64-bounds casts of OGBench's spaces; torchrl's nested TransformedEnv
+    unwrapping by its collector, its SACTrainer "experimental" notice for the pinned 0.15 API, and its INFO lines)."""
     import logging
     import warnings
 
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
     warnings.filterwarnings("ignore", message=".*Box (low|high)'s precision lowered by casting to float32")
     warnings.filterwarnings("ignore", message="Nested TransformedEnvs are automatically unwrapped")
+    warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from torchrl_pql.checkpoints import CheckpointDamaged
-    from torchrl_pql.rundir import RunDirBusy
-    from torchrl_pql.trainer import Interrupted, NonFiniteError, flushed_denormals
+    from torchrl_pql.extras import MissingExtra, extra_of, require
 
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    args, extra = parser.parse_known_args(argv)  # --help and usage errors end here, before torch is imported
+    try:
+        require("train", f"torchrl-pql {args.command}")
+        require("sweep" if args.command == "sweep" else "ogbench", f"torchrl-pql {args.command}")
+        return _run(parser, args, extra)
+    except MissingExtra as err:
+        print(f"torchrl-pql: error: {err}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as err:  # a package that a dataset or option needs
+        if err.name is None or (name := extra_of(err.name)) is None:
+            raise
+        print(f"torchrl-pql: error: {err.name} is not installed: pip install 'torchrl_pql[{name}]'", file=sys.stderr)
+        return 2
+
+
+def _run(parser, args, extra: list[str]) -> int:
+    from torchrl_pql._compat import RenderError
+    from torchrl_pql.checkpoints import CheckpointDamaged
+    from torchrl_pql.data import DatasetError
+    from torchrl_pql.process import flushed_denormals
+    from torchrl_pql.rundir import RunDirBusy
+    from torchrl_pql.signals import Interrupted
+    from torchrl_pql.update import NonFiniteError
+
     quiet_third_party()
     overrides = _split_overrides(parser, args, extra)
     # before any parallel torch work, so every torch thread inherits it; main() from Python restores the caller's

@@ -1,213 +1,68 @@
-"""The one configuration of a PQL run: nested dataclasses named like the constructors' arguments.
+"""The one configuration of a PQL run, for Hydra and the trainer: nested dataclasses named like the constructors'
+arguments.
 
-Each hyperparameter is declared once, here, with its default and help. The
-command line (``torchrl_pql.cli``), Hydra (``ConfigStore``: ``loss=pql`` and
-the whole run as ``pql``) and the Python API derive from it, and
-``tests/test_config.py`` checks every default against the constructor it
-feeds (``inspect.signature``).
+Each hyperparameter is declared once, in :mod:`torchrl_pql.options` (torch-free, so the CLI's ``--help`` needs no
+torch), with its default and help; this module makes the sections Hydra's (``ConfigStore``: ``loss=pql`` and the whole
+run as ``pql``), merges overrides and checks values.
 
-- ``loss``: :class:`PQLLossConfig`, torchrl's ``FQLLossConfig`` plus the variant,
-  ``time_sampler`` (:class:`~torchrl_pql.BetaTimeSampler`) and
-  ``jacobian_regularizer`` (:class:`~torchrl_pql.JacobianRegularizer`);
+- ``loss``: :class:`PQLLossConfig`, torchrl's ``FQLLossConfig`` plus the variant, ``time_sampler``
+  (:class:`~torchrl_pql.BetaTimeSampler`) and ``jacobian_regularizer`` (:class:`~torchrl_pql.JacobianRegularizer`);
 - ``networks``: :func:`~torchrl_pql.make_pql_networks`;
-- ``optim``, ``data``, ``eval``, ``logger``, ``trainer``: the optimizer, the
-  dataset and replay sampling, evaluation, logging and the training run.
+- ``optim``, ``data``, ``eval``, ``logger``, ``trainer``: the optimizer, the dataset and replay sampling, evaluation,
+  logging and the training run.
 
-Overrides are OmegaConf dot-lists (``loss.jacobian_regularizer.weight=0.01``),
-as in a Hydra application; presets (``torchrl_pql.presets``) are such
-overrides, as data.
+Overrides are OmegaConf dot-lists (``loss.jacobian_regularizer.weight=0.01``), as in a Hydra application; presets
+(``torchrl_pql.presets``) are such overrides, as data.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import operator
+import pathlib
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
+
+from torchrl_pql.extras import require
+
+require("train", "torchrl_pql.config")
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 from torchrl.trainers.algorithms.configs.objectives import FQLLossConfig
 
-from torchrl_pql.jacobian import ESTIMATORS, PROBES, TARGETS, TIME_MODES
-from torchrl_pql.loss import PQLLoss, VARIANTS
-from torchrl_pql.networks import ACTIVATIONS, PAPER_HIDDEN_SIZES
-from torchrl_pql.time_sampler import WEIGHTINGS
-from torchrl_pql.update import SCOPES
-
-COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-LOGGERS = ("csv", "wandb", "tensorboard", "none")
-OPTIMIZERS = ("adam", "adamw")
-EVAL_MODES = ("sync", "async")
-
-
-MODULES = ("flow_policy", "actor_network", "qvalue_network")  # PQLLossConfig's fields given at build time
-
-
-def arg(default, help: str, *, choices=None, flag: str | None = None, aliases: tuple[str, ...] = (), free_on_resume: bool = False,
-        neutral: bool = False):
-    """A config field with its help, its allowed values and its command-line flag(s).
-
-    ``flag`` is the short ``--flag`` users type (default: the field name); the
-    dotted path always works as an override. Mutable defaults are copied.
-    ``free_on_resume``: a ``--resume`` may change it (the budget, evaluation, logging, device and
-    speed settings); any other field must equal the run's (``torchrl_pql.rundir.check_resume``).
-    ``neutral``: it changes no result either (speed, logging, places), so a sweep's stored result
-    stands whatever its value (``torchrl_pql.sweep.NEUTRAL``); neutral fields are free on resume.
-    """
-    metadata = {"help": help, "choices": tuple(choices) if choices else None, "flag": flag, "aliases": aliases,
-                "free_on_resume": free_on_resume or neutral, "neutral": neutral}
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=metadata)
-    return field(default=default, metadata=metadata)
+from torchrl_pql.loss import PQLLoss
+from torchrl_pql.options import (  # noqa: F401  (the sections, as this module's names)
+    DataConfig,
+    EvalConfig,
+    JacobianRegularizerConfig,
+    LoggerConfig,
+    LossOptions,
+    NetworksConfig,
+    OptimConfig,
+    RunOptions,
+    TimeSamplerConfig,
+    TrainerConfig,
+    leaves,
+)
 
 
 @dataclass
-class TimeSamplerConfig:
-    """:class:`~torchrl_pql.BetaTimeSampler`: t ~ Beta(alpha, beta), BC weight w_t (eq. 11)."""
+class PQLLossConfig(LossOptions, FQLLossConfig):
+    """Hydra configuration of :class:`~torchrl_pql.PQLLoss`: torchrl's ``FQLLossConfig`` plus PQL's pieces
+    (:class:`~torchrl_pql.options.LossOptions`)."""
 
-    alpha: float = arg(3.0, "Beta(a, b) time sampling: a (paper: 3; 1 is uniform)", flag="beta-alpha")
-    beta: Optional[float] = arg(None, "Beta(a, b): b (default: equal to a)", flag="beta-beta")
-    weighting: str = arg("paper", "BC weight w_t", choices=WEIGHTINGS)
-
-
-@dataclass
-class JacobianRegularizerConfig:
-    """:class:`~torchrl_pql.JacobianRegularizer`: lambda E||du/da_t||_F^2 by Hutchinson probes (eq. 7, 9)."""
-
-    weight: float = arg(0.015, "lambda of the Jacobian penalty (eq. 7)", flag="jacobian-weight")
-    num_probes: Optional[int] = arg(None, "Hutchinson probes per sample (default: 1; 2 for divergence)")
-    estimator: str = arg("hutchinson", "penalty estimator", choices=ESTIMATORS)
-    probe: str = arg("gaussian", "Hutchinson probe distribution", choices=PROBES)
-    time: str = arg("uniform", "where the penalty is evaluated: uniform t (section 4.2) or shared with the BC term (Algorithm 1)",
-                    choices=TIME_MODES, flag="regularizer-time")
-    batch_fraction: float = arg(1.0, "share of the batch the penalty is estimated on (1 = all)", flag="jacobian-batch-fraction")
-    per_coordinate: bool = arg(True, "average the penalty over action coordinates like the flow loss", flag="jacobian-per-coordinate")
-    warmup_steps: int = arg(0, "gradient steps over which lambda ramps up from 0 (0: constant, the paper's)", flag="jacobian-warmup")
-    target: str = arg("velocity", "what is penalised: the velocity's Jacobian (the paper's) or the endpoint prediction's, "
-                      "||I + (1 - t) du/da_t||^2, which is zero for the ideal flow", choices=TARGETS, flag="jacobian-target")
-    time_power: float = arg(0.0, "weight each sample's penalty by (1 - t)^p, p this value (0: none, the paper's)",
-                            flag="jacobian-time-weight")
-
-
-@dataclass
-class PQLLossConfig(FQLLossConfig):
-    """Hydra configuration of :class:`~torchrl_pql.PQLLoss`: torchrl's ``FQLLossConfig`` plus PQL's pieces."""
-
-    variant: str = arg("pql", "the method or one of the paper's ablations", choices=VARIANTS)
-    num_qvalue_nets: int = arg(2, "critics")
-    alpha: float = arg(10.0, "distillation weight (FQL's per-task value by preset)")
-    q_aggregation: str = arg("mean", "aggregation of the target critics", choices=("mean", "min"))
-    normalize_q_loss: bool = arg(False, "divide the actor's Q loss by the detached mean |Q|")
-    gamma: float = arg(0.99, "discount", aliases=("discount",))
-    time_sampler: TimeSamplerConfig = field(default_factory=TimeSamplerConfig)
-    jacobian_regularizer: JacobianRegularizerConfig = field(default_factory=JacobianRegularizerConfig)
     _target_: str = "torchrl_pql.config.make_pql_loss"
 
 
 @dataclass
-class NetworksConfig:
-    """:func:`~torchrl_pql.make_pql_networks` (paper Table 7; FQL's initialisation)."""
-
-    hidden_sizes: list = arg(list(PAPER_HIDDEN_SIZES), "MLP widths of every network")
-    activation: str = arg("gelu", "gelu (exact) or gelu_tanh (FQL's; slower on CPU)", choices=ACTIVATIONS)
-    num_flow_steps: int = arg(10, "Euler steps of the flow policy", flag="flow-steps")
-
-
-@dataclass
-class OptimConfig:
-    """One optimizer over every network, as in FQL."""
-
-    name: str = arg("adamw", "adamw (the paper) or adam (FQL)", choices=OPTIMIZERS, flag="optimizer")
-    lr: float = arg(3e-4, "learning rate")
-    weight_decay: float = arg(0.0, "weight decay")
-
-
-@dataclass
-class DataConfig:
-    """The dataset and how it is sampled."""
-
-    dataset: Optional[str] = arg(None, "ogbench:<name>, minari:<id>, d4rl:<name> or an OGBench .npz path")
-    task: Optional[int] = arg(None, "OGBench evaluation task 1-5 (default: the dataset's)")
-    batch_size: int = arg(256, "transitions per gradient step")
-    data_dir: Optional[str] = arg(None, "dataset cache (default $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)", neutral=True)
-    balanced_sampling: bool = arg(False, "online phase: half of each batch offline, half online (FQL's balanced_sampling); "
-                                  "off: uniform over offline plus online transitions")
-    anneal_steps: int = arg(0, "balanced sampling: the offline half decays linearly to 0 over this many online steps "
-                            "(torchrl's OfflineToOnlineAnnealHook; 0: fixed, as in FQL)")
-
-
-@dataclass
-class EvalConfig:
-    """Evaluation of the one-step policy through torchrl's ``Evaluator``."""
-
-    interval: int = arg(100_000, "gradient steps between evaluations", flag="eval-interval", free_on_resume=True)
-    episodes: int = arg(50, "episodes per evaluation (0: none)", flag="eval-episodes", free_on_resume=True)
-    mode: str = arg("sync", "sync pauses training; async evaluates in a thread while training goes on",
-                    choices=EVAL_MODES, flag="eval-mode", neutral=True)
-    video_interval: int = arg(0, "gradient steps between videos of the policy, into the run's videos/ and to a wandb or "
-                              "tensorboard logger (0: none)", flag="video-interval", neutral=True)
-    video_episodes: int = arg(1, "episodes per video step", flag="video-episodes", neutral=True)
-    video_size: int = arg(160, "video frames' width and height in pixels", flag="video-size", neutral=True)
-
-
-@dataclass
-class LoggerConfig:
-    """Scalars (torchrl loggers), the progress bar and ``metrics.json``."""
-
-    backend: str = arg("csv", "csv, wandb (offline without a network), tensorboard or none", choices=LOGGERS, flag="logger",
-                       neutral=True)
-    interval: int = arg(1000, "gradient steps between logged rows", flag="log-interval", neutral=True)
-    progress: bool = arg(True, "show a progress bar", neutral=True)
-
-
-@dataclass
-class TrainerConfig:
-    """The run: torchrl's ``OfflineToOnlineTrainer`` (``FQLTrainer``'s base) with PQL's hooks."""
-
-    steps: int = arg(1_000_000, "gradient steps (offline)", free_on_resume=True)
-    online_steps: int = arg(0, "then online fine-tuning: environment steps through a torchrl collector, "
-                            "one gradient step each (FQL's online_steps; 0: offline only)", free_on_resume=True)
-    seed: int = arg(0, "seed of torch, NumPy and Python")
-    device: str = arg("cpu", "torch device", neutral=True)
-    tau: float = arg(0.005, "target critic Polyak rate")
-    checkpoint_interval: int = arg(50_000, "gradient steps between checkpoints", neutral=True)
-    keep_last: int = arg(2, "newest checkpoints kept (the best evaluation is kept too)", neutral=True)
-    run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go", neutral=True)
-    threads: Optional[int] = arg(None, "torch CPU threads", neutral=True)
-    compile: bool = arg(False, "torch.compile the update (eager if inductor fails)", neutral=True)
-    compile_scope: str = arg("update", "what is compiled: the whole update function (TorchRL's recipes) or the loss forward alone",
-                             choices=SCOPES, neutral=True)
-    compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES,
-                            neutral=True)
-    cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)", neutral=True)
-    flush_denormal: bool = arg(True, "flush denormal floats to zero, as XLA does (they slow CPU kernels)", neutral=True)
-
-
-@dataclass
-class PQLConfig:
+class PQLConfig(RunOptions):
     """A whole PQL run."""
 
     loss: PQLLossConfig = field(default_factory=PQLLossConfig)
-    networks: NetworksConfig = field(default_factory=NetworksConfig)
-    optim: OptimConfig = field(default_factory=OptimConfig)
-    data: DataConfig = field(default_factory=DataConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    logger: LoggerConfig = field(default_factory=LoggerConfig)
-    trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
 
 # ----------------------------------------------------------------------------- leaves, overrides, checks
-
-
-def leaves(cls=PQLConfig, prefix: str = ""):
-    """``(dotted path, dataclasses.Field)`` of every user-settable field, in declaration order."""
-    for f in dataclasses.fields(cls):
-        if f.name.startswith("_") or f.name in MODULES or f.name == "reduction":
-            continue  # Hydra internals, modules passed at build time, and reduction (the trainer needs "mean")
-        if dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None):
-            yield from leaves(f.default_factory, prefix + f.name + ".")
-        elif "help" in f.metadata:
-            yield prefix + f.name, f
 
 
 def apply(cfg: PQLConfig, *changes: dict[str, Any] | list[str]) -> PQLConfig:
@@ -294,9 +149,39 @@ def to_dict(cfg: PQLConfig) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(values: dict) -> PQLConfig:
-    """The inverse of :func:`to_dict` (a saved ``config.json``), type-checked."""
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PQLConfig), values))
+def from_dict(values: dict, source: str = "config") -> PQLConfig:
+    """The inverse of :func:`to_dict` (a saved ``config.json``), type-checked and validated; a key this version does
+    not know, or a value of the wrong type or out of range, is one ValueError naming ``source`` and the keys."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    from torchrl_pql import __version__
+
+    known = set(_paths(to_dict(PQLConfig())))
+    if unknown := [key for key in _paths(values) if key not in known]:
+        raise ValueError(f"{source}: {', '.join(unknown)}: not known to torchrl_pql {__version__}")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(PQLConfig), values))
+        validate(cfg)
+    except (OmegaConfBaseException, ValueError) as err:
+        key = getattr(err, "full_key", None)
+        raise ValueError(f"{source}: {key + ': ' if key else ''}{str(err).splitlines()[0].removeprefix('config: ')}") from None
+    return cfg
+
+
+def read_config(path) -> PQLConfig:
+    """A run directory's ``config.json`` (:func:`from_dict`), every fault one ValueError naming the file."""
+    try:
+        values = json.loads(pathlib.Path(path).read_text())
+    except ValueError as err:
+        raise ValueError(f"{path}: not JSON ({err})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: not a configuration (a JSON {type(values).__name__})")
+    return from_dict(values, source=str(path))
+
+
+def _paths(values: dict, prefix: str = ""):
+    for key, value in values.items():
+        yield from _paths(value, f"{prefix}{key}.") if isinstance(value, dict) and value else [prefix + str(key)]
 
 
 # ----------------------------------------------------------------------------- builders
@@ -310,11 +195,9 @@ def _kwargs(section) -> dict:
 
 def make_pql_loss(*, variant: str = "pql", gamma: float = 0.99, flow_policy=None, actor_network=None, qvalue_network=None,
                   time_sampler=None, jacobian_regularizer=None, **kwargs) -> PQLLoss:
-    """Builds a PQLLoss variant and its TD(0) value estimator with discount ``gamma``.
-
-    The Hydra target of :class:`PQLLossConfig`; ``time_sampler`` and
-    ``jacobian_regularizer`` are their configs (dataclass, dict or DictConfig).
-    """
+    """Builds a PQLLoss variant and its TD(0) value estimator with discount ``gamma``: the Hydra target of
+    :class:`PQLLossConfig`; ``time_sampler`` and ``jacobian_regularizer`` are their configs (dataclass, dict or
+    DictConfig)."""
     loss = PQLLoss.from_variant(variant, flow_policy, actor_network, qvalue_network, time_sampler=_kwargs(time_sampler),
                                 jacobian_regularizer=_kwargs(jacobian_regularizer), **kwargs)
     loss.make_value_estimator(gamma=gamma)
@@ -324,17 +207,5 @@ def make_pql_loss(*, variant: str = "pql", gamma: float = 0.99, flow_policy=None
 ConfigStore.instance().store(group="loss", name="pql", node=PQLLossConfig)
 ConfigStore.instance().store(name="pql", node=PQLConfig)
 
-__all__ = [
-    "PQLConfig",
-    "PQLLossConfig",
-    "TimeSamplerConfig",
-    "JacobianRegularizerConfig",
-    "NetworksConfig",
-    "OptimConfig",
-    "DataConfig",
-    "EvalConfig",
-    "LoggerConfig",
-    "TrainerConfig",
-    "apply",
-    "make_pql_loss",
-]
+__all__ = ["PQLConfig", "PQLLossConfig", "TimeSamplerConfig", "JacobianRegularizerConfig", "NetworksConfig", "OptimConfig",
+           "DataConfig", "EvalConfig", "LoggerConfig", "TrainerConfig", "apply", "make_pql_loss"]

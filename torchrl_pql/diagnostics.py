@@ -1,25 +1,19 @@
 """What the continuity penalty does to the flow, measured on a trained run.
 
-No FQL or PQL code reports these; they are the mechanism behind the paper's claim
-that the regularizer makes the behaviour flow smoother:
+No FQL or PQL code reports these; they are the mechanism behind the paper's claim that the regularizer smooths the flow:
 
-- ``jacobian_norm_sq``: ``E ||d u(s, a_t, t) / d a_t||_F^2`` at the interpolant
-  ``a_t = (1 - t) x0 + t a`` (dataset ``s, a``; ``x0 ~ N(0, I)``), exactly (one
-  backward pass per action coordinate), on a grid of ``t``. For near-deterministic
-  demonstrations the ideal velocity ``(a - a_t) / (1 - t)`` has ``d / (1 - t)^2``
-  (``ideal``): the penalty is largest where the flow must contract most.
-- ``straightness``: ``E sum_k ||v_{k+1} - v_k||^2`` along the Euler paths the
-  policy integrates (``v_k = u(s, x_k, k / N)``), 0 for a straight path;
-  ``straightness_relative`` divides it by ``E ||x_N - x_0||^2``.
-- ``flow_loss``: the flow-matching loss ``E ||u(s, a_t, t) - (a - x0)||^2 / d`` at each
-  ``t`` of the grid (FQL's per-coordinate BC loss, unweighted), where the fit is lost;
-  ``action_mse``: ``E ||clip(x_N) - a||^2 / d``, the flow's 10-step action (clipped to the
-  action bounds, as the policy acts) against the dataset's (small for a precise policy on
+- ``jacobian_norm_sq``: ``E ||d u(s, a_t, t) / d a_t||_F^2`` at the interpolant ``a_t = (1 - t) x0 + t a`` (dataset
+  ``s, a``; ``x0 ~ N(0, I)``), exactly (one backward pass per action coordinate), on a grid of ``t``. For
+  near-deterministic demonstrations the ideal velocity ``(a - a_t) / (1 - t)`` has ``d / (1 - t)^2`` (``ideal``): the
+  penalty is largest where the flow must contract most.
+- ``straightness``: ``E sum_k ||v_{k+1} - v_k||^2`` along the Euler paths the policy integrates
+  (``v_k = u(s, x_k, k / N)``), 0 for a straight path; ``straightness_relative`` divides it by ``E ||x_N - x_0||^2``.
+- ``flow_loss``: the flow-matching loss ``E ||u(s, a_t, t) - (a - x0)||^2 / d`` at each ``t`` of the grid (FQL's
+  per-coordinate BC loss, unweighted), where the fit is lost; ``action_mse``: ``E ||clip(x_N) - a||^2 / d``, the flow's
+  10-step action (clipped to the action bounds, as the policy acts) against the dataset's (small for a precise policy on
   near-deterministic demonstrations).
-- ``flow_noise_sensitivity``: ``E ||d x_N / d x_0||_F^2``, how much the flow's
-  action moves with its initial noise (``d`` for the identity, 0 for a
-  deterministic policy); ``one_step_noise_sensitivity`` is the same for the
-  distilled one-step actor ``mu(s, z)``.
+- ``flow_noise_sensitivity``: ``E ||d x_N / d x_0||_F^2``, how much the flow's action moves with its initial noise
+  (``d`` for the identity, 0 for a deterministic policy); ``one_step_noise_sensitivity`` is the one-step actor's.
 """
 from __future__ import annotations
 
@@ -28,6 +22,7 @@ import pathlib
 import torch
 
 from torchrl_pql.loss import PQLLoss
+from torchrl_pql.options import VARIANTS
 from torchrl_pql.report import pyplot, save_figure
 
 T_GRID = tuple(round(0.05 * i, 2) for i in range(20))  # 0, 0.05, ..., 0.95
@@ -82,14 +77,14 @@ def diagnose_run(run_dir, *, batch: int = 1024, seed: int = 0, best: bool = Fals
     """Loads a run's newest (or best) checkpoint and measures it on ``batch`` dataset transitions."""
     from torchrl.checkpoint import Checkpoint
 
-    from torchrl_pql.trainer import load_run
+    from torchrl_pql.runs import load_run
 
     cfg, dataset, loss, path = load_run(run_dir, best=best, data_dir=data_dir)
     rows = torch.randperm(len(dataset.data), generator=torch.Generator().manual_seed(seed))[:batch]
     sample = dataset.data[rows].to("cpu")
     result = flow_diagnostics(loss.to("cpu"), sample["observation"].float(), sample["action"].float(), seed=seed)
     return {"run": pathlib.Path(run_dir).name, "variant": cfg.loss.variant, "step": Checkpoint.manifest(path)["metadata"]["step"],
-            "jacobian_weight": 0.0 if cfg.loss.variant in ("fql", "no_pde") else cfg.loss.jacobian_regularizer.weight, **result}
+            "jacobian_weight": 0.0 if VARIANTS[cfg.loss.variant]["penalty"] is None else cfg.loss.jacobian_regularizer.weight, **result}
 
 
 def plot(results: list[dict], path) -> pathlib.Path:
@@ -125,7 +120,8 @@ def to_markdown(results: list[dict]) -> str:
     for r in results:
         j, fit = dict(zip(r["t"], r["jacobian_norm_sq"])), dict(zip(r["t"], r["flow_loss"]))
         lines.append(f"| {r['run']} | {r['variant']} | {r['jacobian_weight']} | {r['step']:,} | "
-                     f"{j[0.0]:.2f} / {j[0.5]:.2f} / {j[0.95]:.2f} | {fit[0.5]:.3f} / {fit[0.95]:.3f} | {r['straightness']:.3f} ({r['straightness_relative']:.3f}) | "
+                     f"{j[0.0]:.2f} / {j[0.5]:.2f} / {j[0.95]:.2f} | {fit[0.5]:.3f} / {fit[0.95]:.3f} | "
+                     f"{r['straightness']:.3f} ({r['straightness_relative']:.3f}) | "
                      f"{r['flow_noise_sensitivity']:.3f} / {r['one_step_noise_sensitivity']:.3f} | {r['action_mse']:.4f} |")
     return "\n".join(lines) + "\n"
 

@@ -1,10 +1,13 @@
-"""Evaluation through torchrl's :class:`~torchrl.collectors.Evaluator`: the dataset's
-environment as a TorchRL env, the one-step policy with fresh N(0, I) noise per step
-(as FQL evaluates), episodes collected by the Evaluator's collector."""
+"""Evaluation through torchrl's :class:`~torchrl.collectors.Evaluator`: the dataset's environment as a TorchRL env, the
+one-step policy with fresh N(0, I) noise per step (as FQL evaluates), episodes collected by the Evaluator's collector."""
 from __future__ import annotations
 
 import copy
 import functools
+
+from torchrl_pql.extras import require
+
+require("train", "torchrl_pql.evaluate")
 
 import gymnasium
 import numpy as np
@@ -22,14 +25,11 @@ from torchrl_pql.data import OfflineDataset
 
 
 class EvalPolicy(TensorDictModuleBase):
-    """The one-step policy for evaluation: fresh N(0, I) noise per step, actions in [-1, 1]
-    (the environment's :func:`action_scaling` maps them to its units, as training's data were mapped).
+    """The one-step policy for evaluation: fresh N(0, I) noise per step, actions in [-1, 1] (see :func:`action_scaling`).
 
-    It holds a copy of a :class:`~torchrl.modules.OneStepPolicy`'s ``module`` under
-    the same name, so the training actor's weights (``TensorDict.from_module``)
-    load into it by name. Its noise comes from a generator of its own: evaluation,
-    in the training thread or in the Evaluator's, never draws from the global torch
-    RNG, so training's random stream (and exact resume) is untouched.
+    It holds a copy of a :class:`~torchrl.modules.OneStepPolicy`'s ``module`` under the same name, so the training
+    actor's weights (``TensorDict.from_module``) load into it by name. Its noise comes from a generator of its own, so
+    evaluation (in the training thread or the Evaluator's) leaves the global torch RNG, and exact resume, untouched.
     """
 
     def __init__(self, actor_network: OneStepPolicy, *, seed: int = 0) -> None:
@@ -48,8 +48,8 @@ class EvalPolicy(TensorDictModuleBase):
 
 
 def action_scaling(low, high) -> ActionScaling:
-    """torchrl's ``ActionScaling`` from the dataset's action bounds: the policy acts in [-1, 1], the
-    environment receives ``low + (a + 1) (high - low) / 2`` (the inverse of the data's mapping)."""
+    """torchrl's ``ActionScaling`` from the dataset's action bounds: the policy acts in [-1, 1], the environment
+    receives ``low + (a + 1) (high - low) / 2`` (the inverse of the data's mapping)."""
     low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
     return ActionScaling(loc=(high + low) / 2, scale=(high - low) / 2)
 
@@ -86,12 +86,10 @@ class EpisodeEnd(gymnasium.Wrapper):
 
 
 def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, wrappers=(), **make_kwargs):
-    """The dataset's evaluation environment as a TorchRL env with float32
-    observations and actions in [-1, 1] (:func:`action_scaling`), and its episode step limit.
-    A dict observation is concatenated into ``observation`` in the dataset's order
-    (``dataset.observation_keys``), as the dataset flattened it. ``wrappers`` (gymnasium wrapper
-    classes or factories) wrap the gymnasium env in turn; ``make_kwargs`` go to ``gymnasium.make``
-    (``render_mode``, ``width``, ...)."""
+    """The dataset's evaluation environment as a TorchRL env with float32 observations and actions in [-1, 1]
+    (:func:`action_scaling`), and its episode step limit. A dict observation is concatenated into ``observation`` in the
+    dataset's order (``dataset.observation_keys``). ``wrappers`` (gymnasium wrapper classes or factories) wrap the
+    gymnasium env in turn; ``make_kwargs`` go to ``gymnasium.make`` (``render_mode``, ``width``, ...)."""
     gym_env = dataset.make_env(**make_kwargs)
     max_steps = gym_env.spec.max_episode_steps if gym_env.spec is not None else None
     if dataset.hub == "ogbench":
@@ -100,8 +98,8 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, wrappe
         gym_env = wrapper(gym_env)
     env = GymWrapper(gym_env, device="cpu")
     if dataset.hub == "ogbench":
-        # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's
-        # preallocated rollout then resizes it on every evaluation (deprecated in torch)
+        # the spec given, not inferred: torchrl infers shape () for this (1,) entry, and the collector's preallocated
+        # rollout then resizes it on every evaluation (deprecated in torch)
         success_spec = {"success": Unbounded(shape=(1,), dtype=torch.float32)}
         env.set_info_dict_reader(default_info_dict_reader(["success"], spec=success_spec))
     transforms = [DoubleToFloat(), action_scaling(dataset.action_low, dataset.action_high)]
@@ -115,9 +113,8 @@ def make_torchrl_env(dataset: OfflineDataset, *, seed: int | None = None, wrappe
 
 
 def start_as_the_evaluator(env, policy: EvalPolicy) -> None:
-    """Leaves a freshly seeded ``env`` and ``policy`` where torchrl 0.15's Evaluator starts its
-    first episode (it resets its env once more and draws the policy's noise once before it), so
-    that ``env.rollout(max_steps, policy)`` plays that episode."""
+    """Leaves a freshly seeded ``env`` and ``policy`` where torchrl 0.15's Evaluator starts its first episode (it resets
+    its env once more and draws the policy's noise once before it): ``env.rollout(max_steps, policy)`` then plays it."""
     env.reset()
     torch.randn(policy.module.action_dim, generator=policy.generator)
 
@@ -135,16 +132,15 @@ def _success(trajectories: TensorDictBase) -> dict[str, float]:
 def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0, on_episode_end=None) -> Evaluator:
     """A torchrl Evaluator of the one-step policy on the dataset's environment.
 
-    It holds its own copy of the policy; :meth:`Evaluator.evaluate` and
-    :meth:`~Evaluator.trigger_eval` load the weights they are given into it.
-    Metrics: ``eval/reward`` (mean return), ``eval/episode_length``, and
-    ``eval/success`` (OGBench, %) or ``eval/normalized_score`` (D4RL reference
-    returns), see :func:`scores`.
+    It holds its own copy of the policy; :meth:`Evaluator.evaluate` and :meth:`~Evaluator.trigger_eval` load the weights
+    they are given into it. Metrics: ``eval/reward`` (mean return), ``eval/episode_length``, and ``eval/success``
+    (OGBench, %) or ``eval/normalized_score`` (D4RL reference returns), see :func:`scores`.
     """
     env, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
     env.close()
     return Evaluator(
-        lambda: make_torchrl_env(dataset, seed=seed, wrappers=[functools.partial(EpisodeEnd, callback=on_episode_end)] if on_episode_end else ())[0],
+        lambda: make_torchrl_env(dataset, seed=seed,
+                                 wrappers=[functools.partial(EpisodeEnd, callback=on_episode_end)] if on_episode_end else ())[0],
         policy_factory=lambda env: EvalPolicy(actor_network, seed=seed),
         num_trajectories=episodes,
         max_steps=max_steps,
@@ -157,8 +153,8 @@ def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, see
 
 
 def scores(result: dict, dataset: OfflineDataset) -> dict[str, float]:
-    """An Evaluator result as the numbers we report: return, episode length, and
-    success (%) or the D4RL normalised score (100 = expert reference) where they exist."""
+    """An Evaluator result as the numbers we report: return, episode length, and success (%) or the D4RL normalised
+    score (100 = expert reference) where they exist."""
     out = {"return": float(result["eval/reward"]), "episode_length": float(result["eval/episode_length"])}
     if "eval/success" in result:
         out["success"] = float(result["eval/success"])
@@ -169,8 +165,7 @@ def scores(result: dict, dataset: OfflineDataset) -> dict[str, float]:
 
 
 def evaluate(actor_network, dataset: OfflineDataset, *, episodes: int, seed: int = 0, progress: bool = False) -> dict[str, float]:
-    """Blocking evaluation of ``episodes`` episodes (what ``torchrl-pql eval`` runs), with a
-    progress bar of finished episodes if ``progress``."""
+    """Blocking evaluation of ``episodes`` episodes (what ``torchrl-pql eval`` runs), with a progress bar if ``progress``."""
     from tqdm.auto import tqdm
 
     with tqdm(total=episodes, desc="eval", unit="ep", disable=not progress, dynamic_ncols=True) as bar:

@@ -1,111 +1,24 @@
-"""What torchrl 0.15's trainer and checkpoints lack for an offline PQL run, as small pieces.
-
-:class:`UpdateStepper`, :class:`TrainLog`, :class:`StepEvaluatorHook`, :class:`VideoHook` and
-:class:`StopOnSignal`, each with a test of what torchrl does alone (``tests/test_hooks.py``).
-Checkpoints are ``torchrl_pql.checkpoints``.
-"""
+"""The trainer hooks torchrl 0.15 lacks for an offline PQL run: :class:`TrainLog`, :class:`StepEvaluatorHook` and
+:class:`VideoHook`, each with a test of what torchrl does alone (``tests/test_hooks.py``). Signals are
+``torchrl_pql.signals``, the optimization step ``torchrl_pql.trainer.UpdateStepper``, checkpoints
+``torchrl_pql.checkpoints``."""
 from __future__ import annotations
 
 import importlib.util
 import json
 import pathlib
-import signal
 import time
 
 import torch
-from torchrl.checkpoint import StopOnSignal as _StopOnSignal
-from torchrl.trainers import OptimizationStepper, TrainerHookBase
+from torchrl.trainers import TrainerHookBase
 
 from torchrl_pql.evaluate import scores
-from torchrl_pql.update import NonFiniteError
-
-
-class Interrupted(RuntimeError):
-    """SIGINT or SIGTERM (or another stop signal) arrived; a checkpoint was written. ``signals``:
-    the names of every stop signal that arrived, copies included, first first."""
-
-    def __init__(self, message: str, signals=()) -> None:
-        super().__init__(message)
-        self.signals = tuple(signals)
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # torchrl's defaults; the only ones that ever mean "now"
-
-
-class StopOnSignal(_StopOnSignal):
-    """torchrl's ``StopOnSignal`` (the first signal requests a stop at the next loop boundary, a
-    second one interrupts at once), except that a signal within ``copy_window_s`` of the first is
-    taken as a copy of it. A signal to a local sweep's process group reaches a run more than once
-    within milliseconds: directly, and through submitit's local controller, which forwards a
-    SIGTERM and answers a SIGINT with one of its own. torchrl would take a copy as "interrupt now"
-    and lose the checkpoint the first signal asked for; who means "now" signals again after the window.
-    Only SIGINT and SIGTERM (a person's, or a scheduler's last word) ever mean "now": another stop
-    signal, such as a scheduler's pre-emption warning that may follow a SIGTERM seconds later, only
-    adds its name to :attr:`received`.
-
-    Nested in another one (a sweep's job around a run's trainer), it starts with the stop that the
-    outer one has already been asked for: a signal while a run's data loaded stops its training before
-    its first step, not at its end.
-    """
-
-    def __init__(self, signals=STOP_SIGNALS, *, on_request=None, copy_window_s: float = 1.0) -> None:
-        super().__init__(signals, on_request=on_request)
-        self.copy_window_s = copy_window_s
-        self.first_at: float | None = None
-        self.received: list[str] = []  # every signal, copies included
-
-    def __enter__(self) -> StopOnSignal:
-        outer = next((h for h in map(signal.getsignal, self.signals) if isinstance(h, _StopOnSignal) and h.requested), None)
-        super().__enter__()
-        if outer is not None and not self.requested:
-            self(signal.Signals[outer.signal_name], None)
-        return self
-
-    def __call__(self, signal_number: int, frame) -> None:
-        self.received.append(signal.Signals(signal_number).name)
-        if self.first_at is None:
-            self.first_at = time.monotonic()
-        elif time.monotonic() - self.first_at < self.copy_window_s or signal_number not in STOP_SIGNALS:
-            return
-        super().__call__(signal_number, frame)
-
-
-class UpdateStepper(OptimizationStepper):
-    """The trainer's optimization step as one :func:`~torchrl_pql.update.make_update` call: loss,
-    backward, optimizer step and target update, compiled whole when asked, with no host read.
-
-    torchrl's ``DefaultOptimizationStepper`` reads the gradient norm on the host every step
-    (``float(gn)``) and lets a NaN reach the parameters (``tests/test_hooks.py`` shows it). Here the
-    device's record of a skipped non-finite step is read every ``check_every`` steps (the log rows),
-    at the last step and before every checkpoint (:meth:`check`), raising :class:`NonFiniteError`.
-    """
-
-    def __init__(self, update, *, check_every: int, last_step: int) -> None:
-        self.update, self.check_every, self.last_step = update, check_every, last_step
-
-    def step(self, trainer, sub_batch):
-        losses = self.update(sub_batch)
-        step = trainer.completed_steps
-        if step % self.check_every == 0 or step >= self.last_step:
-            self.check(trainer)
-        return losses
-
-    def check(self, trainer) -> None:
-        try:
-            self.update.check()
-        except NonFiniteError:
-            trainer.request_stop("non-finite value")  # no final evaluation on the way out
-            raise
-
-    def register(self, trainer, name: str = "optimization_stepper") -> None:
-        super().register(trainer, name)
-        trainer.register_op("setup", lambda: self.update.start_at(trainer.completed_steps))
+from torchrl_pql.report import score_key
 
 
 class TrainLog(TrainerHookBase):
-    """Every ``interval`` steps: a row of steps/s, gradient norm, the loss
-    outputs' means and (online) the environment steps collected, to the logger (``train/<key>``) and the run's history; the
-    progress bar every step. The history is checkpointed with the run."""
+    """Every ``interval`` steps, a row of steps/s, gradient norm, the loss outputs' means and (online) environment steps
+    collected, to the logger (``train/<key>``) and the run's history (checkpointed); the progress bar every step."""
 
     def __init__(self, *, interval: int, total: int, progress: bool, logger=None) -> None:
         self.interval, self.total, self.progress, self.logger = interval, total, progress, logger
@@ -158,18 +71,13 @@ class TrainLog(TrainerHookBase):
 class StepEvaluatorHook(TrainerHookBase):
     """Evaluation through torchrl's :class:`~torchrl.collectors.Evaluator`, scheduled by gradient steps.
 
-    torchrl's ``EvaluatorHook`` runs at ``post_steps`` and counts ``collected_frames``; an offline
-    run has neither (``tests/test_hooks.py`` shows it never evaluates), and its scheduling is in
-    private methods, so this is a hook of its own on the Evaluator's public API (upstream: an
-    ``EvaluatorHook`` that counts optimizer steps). It runs after each update (``post_optim``,
-    after the target update) and evaluates every ``every_steps`` steps, at the last step and at
-    the steps in ``also_at`` (the end of the offline phase), before that step's checkpoint is
-    written. ``synchronous`` evaluations pause training; otherwise the Evaluator runs them in its
-    thread and results are logged when they arrive (so checkpoints carry no score for
-    ``keep_best``). A run stopped by a signal or an error is not evaluated at its stop step.
-    Results go to the trainer's logger as ``evaluation/<metric>`` (torchrl's names) and to
-    ``history["eval"]``; the checkpointed state has ``EvaluatorHook``'s keys.
-    """
+    torchrl's ``EvaluatorHook`` runs at ``post_steps`` and counts ``collected_frames``; an offline run has neither
+    (``tests/test_hooks.py`` shows it never evaluates), and its scheduling is private, so this hook uses the Evaluator's
+    public API (upstream: an ``EvaluatorHook`` that counts optimizer steps). At ``post_optim`` (after the target update)
+    it evaluates every ``every_steps`` steps, at the last step and at ``also_at`` (the offline phase's end), before that
+    step's checkpoint. ``synchronous`` evaluations pause training; others run in the Evaluator's thread and are logged
+    on arrival (so checkpoints carry no score for ``keep_best``). A run stopped by a signal or error is not evaluated at
+    its stop step. Results go to the trainer's logger (``evaluation/<metric>``, torchrl's names) and ``history["eval"]``."""
 
     def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print,
                  also_at: tuple[int, ...] = (), wait_at_end_timeout: float = 60.0):
@@ -200,9 +108,8 @@ class StepEvaluatorHook(TrainerHookBase):
 
     @property
     def awaiting(self) -> bool:
-        """A triggered evaluation whose result has not been logged. torchrl's Evaluator clears
-        ``pending`` up to 0.1 s before its result can be polled: ``pending`` alone would start
-        another evaluation in that window, and miss the last result at the end."""
+        """A triggered evaluation whose result has not been logged. torchrl's Evaluator clears ``pending`` up to 0.1 s
+        before its result can be polled: ``pending`` alone would start another one then, and miss the last result."""
         return self.last_triggered is not None and self.last_triggered != self.last_completed
 
     def evaluate_now(self, step: int) -> None:
@@ -221,14 +128,12 @@ class StepEvaluatorHook(TrainerHookBase):
             self.last_triggered = step
 
     def setup(self) -> None:
-        # Nothing to evaluate before the first step; the next evaluation follows the configured
-        # interval from the step reached (torchrl's hook restores the next due step of the run
-        # that wrote the checkpoint, so a resume with another eval.interval kept the old one).
+        # Nothing to evaluate before the first step; the next one follows the configured interval from the step reached
+        # (torchrl's hook restores the checkpoint's next due step: a resume with another eval.interval keeps the old one).
         self.next_due = (self.trainer.completed_steps // self.every_steps + 1) * self.every_steps
 
     def shutdown(self) -> None:
-        # stop_reason is PQLTrainer's; another torchrl trainer keeps it private
-        stopped = getattr(self.trainer, "stop_reason", None) is not None or getattr(self.trainer, "_stop_training", False)
+        stopped = getattr(self.trainer, "stop_reason", None) is not None  # PQLTrainer's (torchrl keeps its own private)
         try:
             if not stopped:
                 self.poll()
@@ -246,19 +151,19 @@ class StepEvaluatorHook(TrainerHookBase):
             self.evaluator.shutdown()
 
     def state_dict(self):
-        return {"next_due_frame": self.next_due, "last_completed_frame": self.last_completed}
+        return {"next_due_step": self.next_due, "last_completed_step": self.last_completed}
 
     def load_state_dict(self, state_dict) -> None:
-        # Nothing is in flight after a restore, so the step last triggered is the step last evaluated;
-        # left at None, a run resumed at its last step evaluated that step again.
-        self.next_due = int(state_dict["next_due_frame"])
-        last = state_dict.get("last_completed_frame")
+        # Nothing is in flight after a restore, so the step last triggered is the step last evaluated (left at None, a
+        # run resumed at its last step would evaluate it again). "*_frame": the keys of 0.1.0's checkpoints.
+        self.next_due = int(state_dict.get("next_due_step", state_dict.get("next_due_frame")))
+        last = state_dict.get("last_completed_step", state_dict.get("last_completed_frame"))
         self.last_completed = self.last_triggered = None if last is None else int(last)
 
     def latest_score(self, step: int) -> float | None:
         """The score of the evaluation of step ``step``'s weights, if it has finished."""
         row = next((r for r in reversed(self.history["eval"]) if r["step"] == step), None)
-        return None if row is None else next(row[k] for k in ("success", "normalized_score", "return") if k in row)
+        return None if row is None else row[score_key(row, "return")]
 
     def register(self, trainer, name: str = "evaluator_hook") -> None:
         self.trainer = trainer
@@ -269,12 +174,11 @@ class StepEvaluatorHook(TrainerHookBase):
 
 
 class VideoHook(TrainerHookBase):
-    """Every ``every_steps`` gradient steps, ``episodes`` episodes of the policy with that step's
-    weights, rendered (:func:`torchrl_pql.video.render_episodes`; training pauses meanwhile) into
-    ``directory`` as ``step-<n>_episode-<i>_...`` files, and to a wandb or tensorboard logger as
-    ``evaluation/video`` where its encoder (moviepy) is installed; a logger that cannot take it is
-    said once. Written here: torchrl's ``LogValidationReward`` counts collected frames, as
-    ``EvaluatorHook`` does (the writer: see ``torchrl_pql.video``). Torch's global generator is left as it was."""
+    """Every ``every_steps`` gradient steps, ``episodes`` episodes of the policy with that step's weights, rendered
+    (:func:`torchrl_pql.video.render_episodes`, training paused) into ``directory`` as ``step-<n>_episode-<i>_...``
+    files, and to a wandb or tensorboard logger as ``evaluation/video`` if its encoder (moviepy) is installed (said once
+    if not); torch's global generator is left as it was. Written here: torchrl's ``LogValidationReward`` counts collected
+    frames, as ``EvaluatorHook`` does (the writer: see ``torchrl_pql.video``)."""
 
     def __init__(self, dataset, directory, *, every_steps: int, episodes: int = 1, size: int = 160, seed: int = 0, log=print):
         self.dataset, self.directory, self.every_steps, self.episodes = dataset, pathlib.Path(directory), every_steps, episodes
@@ -312,12 +216,4 @@ class VideoHook(TrainerHookBase):
         trainer.register_op("post_optim", self)
 
 
-__all__ = [
-    "VideoHook",
-    "UpdateStepper",
-    "Interrupted",
-    "StopOnSignal",
-    "STOP_SIGNALS",
-    "StepEvaluatorHook",
-    "TrainLog",
-]
+__all__ = ["StepEvaluatorHook", "TrainLog", "VideoHook"]

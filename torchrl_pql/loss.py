@@ -5,75 +5,58 @@ import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import dispatch, TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential, dispatch
 from tensordict.utils import unravel_key
 from torchrl.modules import FlowMatchingPolicy, OneStepPolicy
 from torchrl.modules.models.flow import FlowMatchingModel
 from torchrl.objectives import FQLLoss
 
-from torchrl_pql.jacobian import has_hooks, JacobianRegularizer, mlp_jvp, supports_mlp_jvp
+from torchrl_pql.jacobian import JacobianRegularizer, has_hooks, mlp_jvp, supports_mlp_jvp
+from torchrl_pql.options import VARIANTS
 from torchrl_pql.time_sampler import BetaTimeSampler
 
 _DEFAULT = object()
-
-# The paper's ablations (Tables 4-6, Fig. 1 and 4): which PQL pieces each one keeps.
-VARIANTS: dict[str, dict] = {
-    "pql": {"beta_time": True, "penalty": "frobenius"},
-    "no_pde": {"beta_time": True, "penalty": None},  # PQL-PDE
-    "uniform_time": {"beta_time": False, "penalty": "frobenius"},  # PQL-Beta
-    "divergence": {"beta_time": True, "penalty": "divergence"},  # PQL with Div
-    "fql": {"beta_time": False, "penalty": None},
-}
 
 
 class PQLLoss(FQLLoss):
     """PDE-regularized Q-learning (PQL).
 
-    Implements "Continuity-Regularized Flow Matching for Offline Reinforcement
-    Learning" (sections 4.1-4.2, Algorithm 1) on top of torchrl's
-    :class:`~torchrl.objectives.FQLLoss`. The actor and critic losses are FQL's;
-    the behaviour-cloning flow loss becomes
+    Implements "Continuity-Regularized Flow Matching for Offline Reinforcement Learning" (sections 4.1-4.2, Algorithm 1)
+    on top of torchrl's :class:`~torchrl.objectives.FQLLoss`. The actor and critic losses are FQL's; the
+    behaviour-cloning flow loss becomes
 
     ``E_{t ~ Beta(a, a)} [w_t ||u(s, a_t, t) - (a - x0)||^2]``  (eq. 11)
     ``+ lambda E ||d u(s, a_t, t) / d a_t||_F^2``  (eq. 7, Hutchinson eq. 9)
 
-    with ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``. The squared velocity
-    error is averaged over action coordinates, as in FQL; the Jacobian norm is
-    the plain squared Frobenius norm (a sum over its entries). The first term
-    is ``loss_flow``, the second ``loss_pde``: both send gradients only into the
-    velocity field, and trainers that sum the ``loss_*`` keys pick up both.
+    with ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``. The squared velocity error is averaged over action coordinates,
+    as in FQL; the Jacobian norm is the plain squared Frobenius norm (a sum over its entries). The first term is
+    ``loss_flow``, the second ``loss_pde``: both send gradients only into the velocity field, and trainers that sum the
+    ``loss_*`` keys pick up both.
 
     Args:
-        flow_policy (FlowMatchingPolicy or TensorDictSequential): behaviour flow
-            policy (see :class:`~torchrl.objectives.FQLLoss`).
+        flow_policy (FlowMatchingPolicy or TensorDictSequential): behaviour flow policy (see
+            :class:`~torchrl.objectives.FQLLoss`).
         actor_network (OneStepPolicy or TensorDictSequential): one-step policy.
         qvalue_network (TensorDictModule or list): critic(s).
 
     Keyword Args:
         num_qvalue_nets (int, optional): number of critics. Defaults to 2.
         alpha (float, optional): distillation weight. Defaults to 10.
-        q_aggregation (str, optional): ``"mean"`` or ``"min"`` over target
-            critics. Defaults to ``"mean"``.
-        normalize_q_loss (bool, optional): divide the actor's Q loss by the
-            detached mean ``|Q|``. Defaults to False.
-        reduction (str, optional): ``"none"``, ``"mean"`` or ``"sum"``.
-            Defaults to ``"mean"``.
-        time_sampler (BetaTimeSampler or None, optional): flow-time sampler and
-            weight. Defaults to ``BetaTimeSampler(3.0)`` (paper weighting);
-            ``None`` is FQL's uniform time with no weight.
-        jacobian_regularizer (JacobianRegularizer or None, optional): the
-            continuity penalty. Defaults to ``JacobianRegularizer()``
-            (lambda = 0.015, one Gaussian probe, uniform time); ``None`` drops
-            the penalty and the ``loss_pde`` key.
+        q_aggregation (str, optional): ``"mean"`` or ``"min"`` over target critics. Defaults to ``"mean"``.
+        normalize_q_loss (bool, optional): divide the actor's Q loss by the detached mean ``|Q|``. Defaults to False.
+        reduction (str, optional): ``"none"``, ``"mean"`` or ``"sum"``. Defaults to ``"mean"``.
+        time_sampler (BetaTimeSampler or None, optional): flow-time sampler and weight. Defaults to
+            ``BetaTimeSampler(3.0)`` (paper weighting); ``None`` is FQL's uniform time with no weight.
+        jacobian_regularizer (JacobianRegularizer or None, optional): the continuity penalty. Defaults to
+            ``JacobianRegularizer()`` (lambda = 0.015, one Gaussian probe, uniform time); ``None`` drops the penalty and
+            the ``loss_pde`` key.
 
-    With ``time_sampler=None`` and ``jacobian_regularizer=None`` the outputs are
-    exactly :class:`~torchrl.objectives.FQLLoss`'s for the same modules, batch
-    and torch seed.
+    With ``time_sampler=None`` and ``jacobian_regularizer=None`` the outputs are exactly
+    :class:`~torchrl.objectives.FQLLoss`'s for the same modules, batch and torch seed.
 
-    Outputs: ``loss_flow``, ``loss_pde``, ``loss_actor``, ``loss_qvalue`` and the
-    detached diagnostics ``jacobian_norm_sq`` (mean penalty estimate before
-    ``lambda``), ``time_weight`` (mean BC weight), FQL's ``distillation_loss``,
-    ``q_loss`` and ``target_value``.
+    Outputs: ``loss_flow``, ``loss_pde``, ``loss_actor``, ``loss_qvalue`` and the detached diagnostics
+    ``jacobian_norm_sq`` (mean penalty estimate before ``lambda``), ``time_weight`` (mean BC weight), FQL's
+    ``distillation_loss``, ``q_loss`` and ``target_value``.
     """
 
     def __init__(
@@ -104,25 +87,12 @@ class PQLLoss(FQLLoss):
             raise TypeError(
                 f"PQLLoss: jacobian_regularizer must be a JacobianRegularizer or None, got {type(jacobian_regularizer)}"
             )
-        super().__init__(
-            flow_policy,
-            actor_network,
-            qvalue_network,
-            num_qvalue_nets=num_qvalue_nets,
-            alpha=alpha,
-            q_aggregation=q_aggregation,
-            normalize_q_loss=normalize_q_loss,
-            reduction=reduction,
-        )
+        super().__init__(flow_policy, actor_network, qvalue_network, num_qvalue_nets=num_qvalue_nets, alpha=alpha,
+                         q_aggregation=q_aggregation, normalize_q_loss=normalize_q_loss, reduction=reduction)
         self.time_sampler = time_sampler
         self.jacobian_regularizer = jacobian_regularizer
         self.action_dim = (flow_policy[-1] if isinstance(flow_policy, TensorDictSequential) else flow_policy).module.action_dim
-        self.out_keys = [
-            "loss_flow",
-            *(["loss_pde"] if jacobian_regularizer is not None else []),
-            "loss_actor",
-            "loss_qvalue",
-        ]
+        self.out_keys = ["loss_flow", *(["loss_pde"] if jacobian_regularizer is not None else []), "loss_actor", "loss_qvalue"]
 
     @classmethod
     def from_variant(
@@ -136,15 +106,13 @@ class PQLLoss(FQLLoss):
         jacobian_regularizer: dict | None = None,
         **kwargs,
     ) -> PQLLoss:
-        """Builds one of the paper's variants: ``"pql"``, ``"no_pde"`` (PQL-PDE),
-        ``"uniform_time"`` (PQL-Beta), ``"divergence"`` (PQL with Div) or ``"fql"``.
+        """Builds one of the paper's variants: ``"pql"``, ``"no_pde"`` (PQL-PDE), ``"uniform_time"`` (PQL-Beta),
+        ``"divergence"`` (PQL with Div) or ``"fql"``.
 
-        ``time_sampler`` and ``jacobian_regularizer`` are keyword arguments of
-        :class:`BetaTimeSampler` and :class:`JacobianRegularizer` (their defaults
-        otherwise); the variant decides which of the two exist and the penalty.
-        ``num_probes`` missing or ``None`` means 1 probe, or 2 for
-        ``"divergence"`` (the least its unbiased estimate needs). Other keyword
-        arguments go to the constructor.
+        ``time_sampler`` and ``jacobian_regularizer`` are keyword arguments of :class:`BetaTimeSampler` and
+        :class:`JacobianRegularizer` (their defaults otherwise); the variant decides which of the two exist and the
+        penalty. ``num_probes`` missing or ``None`` means 1 probe, or 2 for ``"divergence"`` (the least its unbiased
+        estimate needs). Other keyword arguments go to the constructor.
         """
         if variant not in VARIANTS:
             raise ValueError(f"PQLLoss: unknown variant {variant!r}; choose one of {sorted(VARIANTS)}")
@@ -156,18 +124,11 @@ class PQLLoss(FQLLoss):
             if options.get("num_probes") is None:
                 options["num_probes"] = 2 if spec["penalty"] == "divergence" else 1
             regularizer = JacobianRegularizer(**options, penalty=spec["penalty"])
-        return cls(
-            flow_policy,
-            actor_network,
-            qvalue_network,
-            time_sampler=sampler,
-            jacobian_regularizer=regularizer,
-            **kwargs,
-        )
+        return cls(flow_policy, actor_network, qvalue_network, time_sampler=sampler, jacobian_regularizer=regularizer, **kwargs)
 
     def _interpolant(self, action: torch.Tensor, *, beta_time: bool):
-        """``(a_t, x0, t, w_t)``: ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``, t from the
-        Beta sampler (``w_t`` its eq. 11 weight) or, without one, uniform (``w_t`` None)."""
+        """``(a_t, x0, t, w_t)``: ``a_t = (1 - t) x0 + t a``, ``x0 ~ N(0, I)``, t from the Beta sampler (``w_t`` its
+        eq. 11 weight) or, without one, uniform (``w_t`` None)."""
         noise = torch.randn_like(action)
         if beta_time and self.time_sampler is not None:
             time, weight = self.time_sampler.sample(action[..., :1].shape, device=action.device, dtype=action.dtype)
@@ -186,14 +147,12 @@ class PQLLoss(FQLLoss):
     def flow_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The Beta-weighted flow loss (eq. 11), ``E_t[w_t mean_d (u(s, a_t, t) - (a - x0))^2]``.
 
-        Returns the reduced loss, as :meth:`FQLLoss.flow_loss` does (without a time
-        sampler it *is* FQL's: uniform t, no weight)."""
+        Reduced as :meth:`FQLLoss.flow_loss` is; without a time sampler it *is* FQL's (uniform t, no weight)."""
         return self.flow_terms(tensordict)[0]
 
     def flow_terms(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """``(loss_flow, metadata)``: :meth:`flow_loss` and its detached ``time_weight``; with
-        ``time="shared"`` also the penalty at the same ``a_t``, from the same pass (``loss_pde``,
-        ``jacobian_norm_sq``)."""
+        """``(loss_flow, metadata)``: :meth:`flow_loss` and its detached ``time_weight``; with ``time="shared"`` also
+        the penalty at the same ``a_t``, from the same pass (``loss_pde``, ``jacobian_norm_sq``)."""
         action = tensordict.get(self.tensor_keys.action)
         interpolant, noise, time, weight = self._interpolant(action, beta_time=True)
         regularizer = self.jacobian_regularizer
@@ -218,10 +177,9 @@ class PQLLoss(FQLLoss):
     def pde_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """The paper's L_PDE, ``lambda E||d u(s, a_t, t) / d a_t||_F^2`` (eq. 7, Hutchinson eq. 9).
 
-        Returns ``(loss_pde, metadata)``: the reduced penalty with ``lambda`` (over the
-        action dimension with ``per_coordinate``, the default) and the detached
-        ``jacobian_norm_sq`` (its mean before ``lambda``). ``a_t`` has its own noise and
-        uniform t (``time="uniform"``), or Beta t like the flow loss (``time="shared"``;
+        Returns ``(loss_pde, metadata)``: the reduced penalty with ``lambda`` (over the action dimension with
+        ``per_coordinate``, the default) and the detached ``jacobian_norm_sq`` (its mean before ``lambda``). ``a_t`` has
+        its own noise and uniform t (``time="uniform"``), or Beta t like the flow loss (``time="shared"``;
         :meth:`forward` then takes it at the flow loss's own ``a_t``, in the same pass).
         """
         regularizer = self.jacobian_regularizer
@@ -278,11 +236,10 @@ class PQLLoss(FQLLoss):
 class _VelocityField:
     """``u(s, a_t, t)`` of a PQLLoss as a function of the flattened noisy action ``[B, d]``.
 
-    Call it inside the flow policy's ``to_module`` context. ``jvp`` is the fast
-    path :class:`JacobianRegularizer` takes when the velocity operator is a bare
-    :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU/LayerNorm MLP (what
-    :func:`make_pql_networks` builds); it returns ``None`` otherwise (observation
-    encoders, custom networks), and :func:`torch.func.jvp` is used.
+    Call it inside the flow policy's ``to_module`` context. ``jvp`` is the fast path :class:`JacobianRegularizer` takes
+    when the velocity operator is a bare :class:`~torchrl.modules.FlowMatchingPolicy` over a Linear/GELU/LayerNorm MLP
+    (what :func:`make_pql_networks` builds); it returns ``None`` otherwise (observation encoders, custom networks), and
+    :func:`torch.func.jvp` is used.
     """
 
     def __init__(self, loss: PQLLoss, flow_td: TensorDictBase, shape: torch.Size) -> None:
@@ -315,8 +272,7 @@ class _VelocityField:
 
 
 def _slow_jvp(reason: str) -> None:
-    """Says (once per reason) that the Jacobian penalty takes ``torch.func.jvp``: slower, and left
-    out of ``torch.compile``."""
+    """Warns (once per reason) that the Jacobian penalty takes ``torch.func.jvp``: slower, left out of ``torch.compile``."""
     warnings.warn(f"PQLLoss: {reason}, so the Jacobian penalty uses torch.func.jvp (slower, not compiled; its gradient "
                   "through a layer_norm is wrong in torch 2.13)", RuntimeWarning)
 

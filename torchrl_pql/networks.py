@@ -10,11 +10,10 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP, FlowMatchingPolicy, OneStepPolicy
 
-PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
-# "gelu" is the exact (erf) GELU; "gelu_tanh" its tanh approximation, flax's default and
-# so FQL's exact function. They differ by at most 4.7e-4, but PyTorch's CPU kernel for the
-# tanh form is slower (the "tanh GELU" rows of `python benchmarks/speed.py`, in
-# benchmarks/results/speed-*-jax.md).
+from torchrl_pql.options import PAPER_HIDDEN_SIZES
+
+# "gelu" is the exact (erf) GELU; "gelu_tanh" its tanh approximation, flax's default and so FQL's exact function. They
+# differ by at most 4.7e-4, but PyTorch's CPU kernel for the tanh form is slower (benchmarks/speed.py times both).
 ACTIVATIONS = {"gelu": nn.GELU, "gelu_tanh": functools.partial(nn.GELU, approximate="tanh")}
 
 
@@ -28,10 +27,8 @@ def mlp(
 ) -> nn.Sequential:
     """GELU MLP with Glorot-uniform kernels and zero biases, as in FQL.
 
-    LayerNorm's epsilon is 1e-6, flax's default, which FQL uses. With
-    ``layer_norm`` a LayerNorm follows the activation of every hidden layer
-    (FQL's critic). ``activation`` is ``"gelu"`` (exact) or ``"gelu_tanh"``
-    (FQL's flax function; slower on CPU, see ``ACTIVATIONS``).
+    LayerNorm's epsilon is 1e-6, flax's default, which FQL uses. With ``layer_norm`` a LayerNorm follows the activation
+    of every hidden layer (FQL's critic). ``activation`` is ``"gelu"`` (exact) or ``"gelu_tanh"`` (see ``ACTIVATIONS``).
     """
     if activation not in ACTIVATIONS:
         raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
@@ -58,10 +55,9 @@ def policy_mlp(in_features: int, out_features: int, hidden_sizes: Sequence[int],
                activation: str = "gelu") -> nn.Sequential:
     """The flow's and the one-step actor's network: torchrl's ``MLP`` with FQL's Glorot init.
 
-    torchrl's MLP puts a norm layer before the activation and FQL after it, so with
-    ``layer_norm`` (FQL's ``actor_layer_norm``) this is :func:`mlp` instead; the
-    critics are always :func:`mlp` for that reason. Both build the same layers in
-    the same order, so a seed gives the same weights either way.
+    torchrl's MLP puts a norm layer before the activation and FQL after it, so with ``layer_norm`` (FQL's
+    ``actor_layer_norm``) this is :func:`mlp` instead; the critics are always :func:`mlp` for that reason. Both build
+    the same layers in the same order, so a seed gives the same weights either way.
     """
     if layer_norm or activation not in ACTIVATIONS:  # mlp raises on an unknown activation
         return mlp(in_features, out_features, hidden_sizes, layer_norm=layer_norm, activation=activation)
@@ -97,15 +93,12 @@ def make_pql_networks(
 ) -> tuple[FlowMatchingPolicy, OneStepPolicy, list[TensorDictModule]]:
     """Builds the flow policy, the one-step policy and the critics PQLLoss takes.
 
-    Defaults follow the paper's Table 7 and FQL: GELU MLPs of
-    ``[512, 512, 512, 512]``, Glorot-uniform init, LayerNorm in the critic,
-    2 independently initialised critics, 10 Euler steps. Time enters the
-    velocity field as a raw scalar concatenated with ``(s, a_t)``. GELU is the
-    exact one by default; ``activation="gelu_tanh"`` gives FQL's tanh form.
+    Defaults follow the paper's Table 7 and FQL: GELU MLPs of ``[512, 512, 512, 512]``, Glorot-uniform init, LayerNorm
+    in the critic, 2 independently initialised critics, 10 Euler steps. Time enters the velocity field as a raw scalar
+    concatenated with ``(s, a_t)``. GELU is the exact one by default; ``activation="gelu_tanh"`` gives FQL's tanh form.
 
     Returns:
-        ``(flow_policy, actor_network, critics)``; ``critics`` is a list of
-        ``num_qvalue_nets`` modules writing ``state_action_value``.
+        ``(flow_policy, actor_network, critics)``, ``critics`` a list of ``num_qvalue_nets`` modules (``state_action_value``).
     """
     if observation_dim < 1 or action_dim < 1:
         raise ValueError(f"observation_dim and action_dim must be >= 1, got {observation_dim}, {action_dim}")

@@ -1,22 +1,18 @@
 """Per-task settings, as data: FQL's published values (its README) plus PQL's.
 
-Each entry is ``(glob pattern over the dataset name, overrides)``, overrides keyed
-by dotted config paths (``torchrl_pql.config``); every
-matching entry applies, in order, so later, more specific entries win.
-Dataset names are the resolved ones: ``ogbench:<singletask name>``,
-``minari:<id>`` or ``d4rl:<name>``. :data:`PAPER_DATASETS` lists every dataset of the paper's
-Tables 1-3 by the name that loads it.
+Each entry is ``(glob pattern over the dataset name, overrides)``, overrides keyed by dotted config paths
+(``torchrl_pql.config``); every matching entry applies, in order, so later, more specific entries win. Dataset names are
+the resolved ones: ``ogbench:<singletask name>``, ``minari:<id>`` or ``d4rl:<name>``. :data:`PAPER_DATASETS` lists every
+dataset of the paper's Tables 1-3 by the name that loads it.
 """
 from __future__ import annotations
 
 from fnmatch import fnmatch
 
-# PQL's own settings are the config's defaults and hold for every task: lambda = 0.015 and
-# Beta(3, 3) time sampling (paper Appendix E.3 and Table 7: "we selected lambda = 0.015 /
-# alpha = 3.0 for all main experiments"); 1M gradient steps, 500k on D4RL (Table 7).
-# FQL publishes navigate settings for OGBench locomotion; its stitch and explore
+# PQL's own settings are the config's defaults and hold for every task: lambda = 0.015 and Beta(3, 3) time sampling
+# (paper Appendix E.3 and Table 7: "we selected lambda = 0.015 / alpha = 3.0 for all main experiments"); 1M gradient
+# steps, 500k on D4RL (Table 7). FQL publishes navigate settings for OGBench locomotion; its stitch and explore
 # datasets, and the noisy manipulation ones, take the same (the patterns cover them).
-# Keys are dotted paths of torchrl_pql.config.PQLConfig.
 
 TASK_PRESETS: list[tuple[str, dict]] = [
     # OGBench (FQL README); discount 0.995 for antmaze-giant, humanoidmaze, antsoccer (paper Table 7)
@@ -53,9 +49,8 @@ TASK_PRESETS: list[tuple[str, dict]] = [
     ("minari:mujoco/*", {"loss.normalize_q_loss": True, "trainer.steps": 500_000}),
 ]
 
-# The datasets of the paper's Tables 1-3 (paper's name -> the dataset name that loads it).
-# Table 1 is D4RL's own gym-mujoco files (d4rl:<name>): Minari does not carry them (its
-# mujoco/<env>/medium-v0 is a re-collection on the v5 environments, not the same data).
+# Paper's name -> the dataset name that loads it. Table 1 is D4RL's own gym-mujoco files (d4rl:<name>): Minari does not
+# carry them (its mujoco/<env>/medium-v0 is a re-collection on the v5 environments, not the same data).
 PAPER_DATASETS: dict[str, dict[str, str]] = {
     "Table 1 (D4RL Gym-MuJoCo)": {
         f"{env}-{level}-v2": f"d4rl:{env}-{level}-v2"
@@ -83,9 +78,8 @@ def task_preset(dataset_name: str) -> dict:
     return {key: value for pattern, overrides in TASK_PRESETS if fnmatch(dataset_name, pattern) for key, value in overrides.items()}
 
 
-# The embedded default (`torchrl-pql train` with no dataset): OGBench's cube-single play
-# procedure for the first EMBEDDED_EPISODES episodes, then these settings on top of the
-# cube preset. Sized for 2 CPU cores; benchmarks/README.md has how it was chosen.
+# The embedded default (`torchrl-pql train` with no dataset): EMBEDDED_EPISODES episodes of OGBench's cube-single play
+# procedure, then these settings on top of the cube preset; sized for 2 CPU cores (benchmarks/README.md).
 EMBEDDED_ENV = "cube-single"
 EMBEDDED_EPISODES = 150
 EMBEDDED_DEFAULT: dict = {

@@ -5,6 +5,14 @@ import pathlib
 
 import numpy as np
 
+SCORES = ("success", "normalized_score")  # an evaluation's score: its success rate (%), else its D4RL-normalised return
+
+
+def score_key(row: dict, fallback: str | None = None) -> str | None:
+    """The key of ``row``'s score, the first of :data:`SCORES` with a value; else ``fallback`` (the plot and the best
+    checkpoint take ``"return"``; the study, which compares tasks, takes none)."""
+    return next((key for key in SCORES if row.get(key) is not None), fallback if row.get(fallback) is not None else None)
+
 
 def summary_table(metrics: dict) -> str:
     """The final numbers as a small text table."""
@@ -43,7 +51,7 @@ def plot_curves(metrics: dict, path: pathlib.Path) -> pathlib.Path:
 
     train_rows, eval_rows = metrics["train"], metrics["eval"]
     panels = [k for k in ("loss_flow", "loss_pde", "loss_actor", "loss_qvalue", "jacobian_norm_sq") if train_rows and k in train_rows[0]]
-    score = next((k for k in ("success", "normalized_score", "return") if eval_rows and k in eval_rows[0]), None)
+    score = score_key(eval_rows[0], "return") if eval_rows else None
     count = len(panels) + (score is not None)
     fig, axes = plt.subplots(1, max(count, 1), figsize=(3.2 * max(count, 1), 2.8), squeeze=False)
     steps = [row["step"] for row in train_rows]

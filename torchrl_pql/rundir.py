@@ -1,22 +1,20 @@
 """A run directory is one run's: held by one process at a time, and resumed only with its own settings.
 
-- :func:`hold`: an ``fcntl`` lock on ``<run dir>/.lock`` for as long as a process trains there,
-  released by the kernel when the process ends, so a crash leaves no stale lock. The lock file
-  records the holder's pid and host for the message a second process gets. Written by hand:
-  ``filelock`` (torch's dependency) takes the same lock but records no holder, and neither
-  torchrl nor submitit locks a directory.
-- :func:`check_resume`: the configuration a resume brings against the run's ``config.json``,
-  before anything in the directory is written. Only the fields marked ``free_on_resume`` in
-  ``torchrl_pql.config`` (the budget, evaluation, logging, device and speed settings) may
-  differ; any other difference is a :class:`~torchrl_pql.checkpoints.ResumeMismatch` naming
-  every key with both values.
+- :func:`hold`: an ``fcntl`` lock on ``<run dir>/.lock`` for as long as a process trains there, released by the kernel
+  when the process ends, so a crash leaves no stale lock. The lock file records the holder's pid and host for the
+  message a second process gets. Written by hand: ``filelock`` (torch's dependency) takes the same lock but records no
+  holder, and neither torchrl nor submitit locks a directory.
+- :func:`check_resume`: the configuration a resume brings against the run's ``config.json``, before anything in the
+  directory is written. Only the fields marked ``free_on_resume`` in ``torchrl_pql.options`` (the budget, evaluation,
+  logging, device and speed settings) may differ; any other difference is a
+  :class:`~torchrl_pql.checkpoints.ResumeMismatch` naming every key with both values.
 """
 from __future__ import annotations
 
 import contextlib
+import datetime
 import errno
 import fcntl
-import json
 import os
 import pathlib
 import re
@@ -44,9 +42,8 @@ class RunExists(ValueError):
 
 @contextlib.contextmanager
 def hold(run_dir: pathlib.Path):
-    """Holds ``run_dir`` (created if needed) for the duration of the block; raises
-    :class:`RunDirBusy` naming the holder if another process holds it. A directory it created
-    and in which nothing was written is removed at the end."""
+    """Holds ``run_dir`` (created if needed) for the duration of the block; raises :class:`RunDirBusy` naming the holder
+    if another process holds it. A directory it created and in which nothing was written is removed at the end."""
     run_dir = pathlib.Path(run_dir)
     created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -72,19 +69,18 @@ def hold(run_dir: pathlib.Path):
 
 
 def check_resume(cfg, run_dir: pathlib.Path) -> list[str]:
-    """Raises :class:`ResumeMismatch` if ``cfg`` differs from ``run_dir``'s ``config.json`` in a
-    field that is not ``free_on_resume``; returns the free fields that changed, as
-    ``"key: old -> new"`` lines. Reads only."""
-    from torchrl_pql.config import from_dict, get, leaves
+    """Raises :class:`ResumeMismatch` if ``cfg`` differs from ``run_dir``'s ``config.json`` in a field that is not
+    ``free_on_resume``; returns the free fields that changed, as ``"key: old -> new"`` lines. Reads only."""
+    from torchrl_pql.config import get, leaves, read_config
 
     saved_file = pathlib.Path(run_dir) / "config.json"
     if not saved_file.is_file():
         return []
     try:
-        saved = from_dict(json.loads(saved_file.read_text()))
-    except Exception as err:  # noqa: BLE001 - any unreadable or foreign config
-        raise ResumeMismatch(f"resume: {saved_file} is not a readable torchrl_pql config ({type(err).__name__}: "
-                             f"{str(err).splitlines()[0] if str(err) else ''})") from None
+        saved = read_config(saved_file)
+    except (OSError, ValueError) as err:  # read_config names the keys at fault
+        raise ResumeMismatch(f"resume: {saved_file} is not a readable torchrl_pql config "
+                             f"({str(err).removeprefix(f'{saved_file}: ')})") from None
     fixed, free = [], []
     for path, f in leaves():
         old, new = get(saved, path), get(cfg, path)
@@ -105,4 +101,19 @@ def _same_file(old, new) -> bool:
     return pathlib.Path(old).expanduser().resolve() == pathlib.Path(new).expanduser().resolve()
 
 
-__all__ = ["RunDirBusy", "RunExists", "check_resume", "hold"]
+
+def run_dir_for(cfg, dataset_name: str, data_dir: pathlib.Path, *, resume: bool = False) -> str:
+    """``cfg.trainer.run_dir``, or a new ``<data dir>/runs/<dataset>-<variant>-seed<N>-<time>`` (with ``resume``: the
+    newest matching run that has a checkpoint)."""
+    if cfg.trainer.run_dir:
+        return cfg.trainer.run_dir
+    prefix = f"{slug(dataset_name.split(':', 1)[-1])}-{cfg.loss.variant}-seed{cfg.trainer.seed}"
+    runs = data_dir / "runs"
+    if resume:  # the newest of the matching runs that has a checkpoint (a run that failed before one is no run)
+        previous = [p for p in sorted(runs.glob(prefix + "-2*")) if any((p / "checkpoints").glob("checkpoint-*"))]
+        if previous:
+            return str(previous[-1])
+    return str(runs / f"{prefix}-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+
+
+__all__ = ["RunDirBusy", "RunExists", "check_resume", "hold", "run_dir_for"]

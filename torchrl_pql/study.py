@@ -1,15 +1,9 @@
 """Aggregates a sweep's finished runs the way the field reports them.
 
-Per task and variant: the mean and std over seeds and every seed's value (the
-paper's Tables 3 and 6). Across tasks: the interquartile mean (IQM) with
-stratified-bootstrap 95% confidence intervals, performance profiles, and IQM
-curves over training with their confidence bands, all from ``rliable``. Scores are
-success rates (or D4RL-normalised returns) in percent; rliable sees them as
-fractions.
-
-Only the tables' shapes are ours: what rliable does not do is read our result
-files and lay out the paper's table.
-"""
+Per task and variant: the mean and std over seeds and every seed's value (the paper's Tables 3 and 6). Across tasks, from
+``rliable``: the interquartile mean (IQM) with stratified-bootstrap 95% confidence intervals, performance profiles and
+IQM curves over training with their bands. Scores are success rates (or D4RL-normalised returns) in percent; rliable sees
+them as fractions. Only the tables' shapes are ours: rliable neither reads result files nor lays out the paper's table."""
 from __future__ import annotations
 
 import contextlib
@@ -19,22 +13,20 @@ import statistics
 
 import numpy as np
 
-from torchrl_pql.report import pyplot, save_figure
+from torchrl_pql.options import VARIANTS
+from torchrl_pql.report import pyplot, save_figure, score_key
 from torchrl_pql.sweep import Run, Sweep, parse_variant
-
-NAMES = {"pql": "PQL", "no_pde": "PQL-PDE", "uniform_time": "PQL-Beta", "divergence": "PQL (Div)", "fql": "FQL"}
 
 
 def method_name(spec: str) -> str:
     variant, overrides = parse_variant(spec)
-    return " ".join([NAMES.get(variant, variant), *overrides])
+    return " ".join([VARIANTS[variant]["name"] if variant in VARIANTS else variant, *overrides])
 
 
 def score(row: dict) -> float:
     """An evaluation's score: its success rate (%) where the task has one, else its D4RL-normalised return."""
-    for key in ("success", "normalized_score"):
-        if row.get(key) is not None:
-            return row[key]
+    if (key := score_key(row)) is not None:
+        return row[key]
     raise KeyError(f"evaluation at step {row.get('step')} has neither 'success' nor 'normalized_score'")
 
 
@@ -44,9 +36,8 @@ def final_score(result: dict) -> float:
 
 
 def curve(evaluations: list[dict]) -> list[list]:
-    """``[[step, score], ...]``, one point per step. A step evaluated twice (a run resumed before the fix
-    to ``StepEvaluatorHook``'s resume at its last step evaluated the same weights again) gets the mean
-    of its evaluations, so that every one is used and the run's curve has the same steps as the others."""
+    """``[[step, score], ...]``, one point per step. A step evaluated twice (a run resumed at its last step by an older
+    ``StepEvaluatorHook``) gets its evaluations' mean: every one is used, and the curve has the same steps as others'."""
     by_step: dict = {}
     for row in evaluations:
         by_step.setdefault(row["step"], []).append(score(row))
@@ -79,7 +70,7 @@ def collect_dir(results_dir) -> dict:
         if run.group != path.parent.name or run.name != path.stem:
             raise ValueError(f"{path} holds the result of {run.group}/{run.name}")
         runs.append(run)
-    order = {spec: i for i, spec in enumerate(NAMES)}  # PQL's variants first, in the paper's order
+    order = {spec: i for i, spec in enumerate(VARIANTS)}  # PQL's variants first, in the paper's order
     runs.sort(key=lambda r: (order.get(parse_variant(r.spec)[0], len(order)), r.spec, r.seed))
     return collect(Sweep(results_dir.parent, results_dir, match_settings=False), runs)
 
@@ -97,10 +88,9 @@ def _matrix(table: dict, spec: str, tasks: list[str], key=lambda row, i: row["fi
 
 @contextlib.contextmanager
 def _numpy_seeded(seed: int):
-    """numpy's global generator seeded, and put back after; yields a ``RandomState`` of the same seed for
-    rliable's ``random_state``. rliable 1.2's StratifiedBootstrap draws its resamples with
-    ``np.random.choice`` (``update_indices``), not from the ``random_state`` it is handed, so without
-    this the intervals change from one call to the next."""
+    """numpy's global generator seeded, and put back after; yields a ``RandomState`` of the same seed for rliable's
+    ``random_state``. rliable 1.2's StratifiedBootstrap draws its resamples with ``np.random.choice``
+    (``update_indices``), not from the ``random_state`` it is handed, so without this the intervals change per call."""
     import warnings
 
     state = np.random.get_state()
@@ -134,8 +124,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
     taus = np.linspace(0.0, 1.0, 21)
     across: dict = {}
     for spec, (matrix, seeds) in finals.items():
-        # each method's own draws (rliable also draws from numpy's global generator: see _numpy_seeded),
-        # so that a method added to the table leaves the others' intervals as they were
+        # each method's own seeded draws (see _numpy_seeded): adding a method leaves the others' intervals as they were
         with _numpy_seeded(seed) as rng:
             points, intervals = rly.get_interval_estimates({spec: matrix}, iqm_mean, reps=reps, random_state=rng)
             profiles, profile_cis = rly.create_performance_profile({spec: matrix}, taus, reps=reps)
@@ -152,8 +141,7 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             p, ci = rly.get_interval_estimates(per_step, iqm, reps=reps, random_state=rng)
             across[spec]["curve"] = {"step": steps, "iqm": [100 * p[f"{i}"][0] for i in range(len(steps))],
                                      "ci": [(100 * ci[f"{i}"][:, 0]).tolist() for i in range(len(steps))]}
-    # each task's own IQM over its own seeds (every seed it has, not only those every task has); its own
-    # seeding, so that adding a task or seed here leaves the across-task draws as they were
+    # each task's IQM over every seed it has (not only those every task has), seeded apart from the across-task draws
     for task in tasks:
         for spec, row in table[task].items():
             if len(row["final"]) > 1:
@@ -243,7 +231,7 @@ def plot(result: dict, path: pathlib.Path, title: str = "") -> pathlib.Path:
     axes[1].set_ylabel("fraction of runs > τ")
     axes[1].legend(fontsize=7)
     axes[2].set_xlabel("gradient steps")
-    axes[2].xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else f"{x / 1000:g}k")  # 25k ... 200k: whole step numbers ran together
+    axes[2].xaxis.set_major_formatter(lambda x, _: f"{x / 1e6:g}M" if x >= 1e6 else f"{x / 1000:g}k")  # 25k ... 200k
     axes[2].set_ylabel("IQM success (%)")
     fig.suptitle(title or ", ".join(result["tasks"]), fontsize=9)
     return save_figure(fig, path, 120)

@@ -3,18 +3,15 @@
     torchrl-pql sweep ogbench:cube-single-play-singletask-task2-v0 --variants pql fql --seeds 0 1 2 3 \\
         --grid loss.jacobian_regularizer.weight=0.003,0.015 trainer.steps=40000 --cluster slurm --partition gpu
 
-submitit (``AutoExecutor``) does the scheduling: ``--cluster slurm`` submits one job
-per run as a SLURM array (``--array-parallelism`` at a time), ``local`` runs
-``--parallel`` local processes, ``debug`` runs in this process. Every job is
-``Checkpointable``: on a SLURM preemption or time-out submitit requeues it with the
-same arguments (a training run first checkpoints at the signal: :class:`SweepJob`),
-and since a run always resumes from its newest checkpoint and a
-finished run (its result file exists) is read, not rerun, a requeued job, or the
-same sweep command run again, continues where the runs stopped.
+submitit (``AutoExecutor``) does the scheduling: ``--cluster slurm`` submits one job per run as a SLURM array
+(``--array-parallelism`` at a time), ``local`` runs ``--parallel`` local processes, ``debug`` runs in this process.
+Every job is ``Checkpointable``: on a SLURM preemption or time-out submitit requeues it with the same arguments (a
+training run first checkpoints at the signal: :class:`SweepJob`), and since a run always resumes from its newest
+checkpoint and a finished run (its result file exists) is read, not rerun, a requeued job, or the same sweep command run
+again, continues where the runs stopped.
 
-Written here because submitit schedules callables, not configurations: what is ours
-is the grid, the naming of runs, and the compact per-run result (evaluation curve,
-a final evaluation with more episodes) that :mod:`torchrl_pql.study` aggregates.
+Written here because submitit schedules callables, not configurations: ours are the grid, the run names and the compact
+per-run result (evaluation curve, a final evaluation with more episodes) that :mod:`torchrl_pql.study` aggregates.
 """
 from __future__ import annotations
 
@@ -31,14 +28,18 @@ import threading
 import time
 import warnings
 
+from torchrl_pql.extras import require
+
+require("sweep", "torchrl_pql.sweep")
+
 import submitit
 
+from torchrl_pql._compat import submitit_requeue_signal
 from torchrl_pql.config import PQLConfig, apply, leaves, to_dict
-from torchrl_pql.hooks import STOP_SIGNALS, Interrupted, StopOnSignal
+from torchrl_pql.options import CLUSTERS
+from torchrl_pql.process import flushed_denormals
 from torchrl_pql.rundir import slug
-from torchrl_pql.trainer import flushed_denormals
-
-CLUSTERS = ("local", "slurm", "debug")
+from torchrl_pql.signals import STOP_SIGNALS, Interrupted, StopOnSignal
 
 
 def parse_variant(spec: str) -> tuple[str, list[str]]:
@@ -148,10 +149,10 @@ class Sweep:
 
 
 def train_run(run: Run, sweep: Sweep, log=print, stop_signals=STOP_SIGNALS) -> pathlib.Path:
-    """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and
-    writes its compact result; a run whose result exists is not touched. ``stop_signals``: as
-    :func:`~torchrl_pql.trainer.train`'s."""
-    from torchrl_pql.trainer import configure_and_load, evaluate_run, train
+    """Trains (or resumes) one run, evaluates it once more with ``final_episodes``, and writes its compact result; a run
+    whose result exists is not touched. ``stop_signals``: as :func:`~torchrl_pql.trainer.train`'s."""
+    from torchrl_pql.runs import configure_and_load, evaluate_run
+    from torchrl_pql.trainer import train
 
     result_file = sweep.result_file(run)
     if sweep.result(run) is not None:
@@ -191,25 +192,24 @@ def _overrides(config: dict, prefix: str = "") -> list[str]:
 
 
 class SweepJob(submitit.helpers.Checkpointable):
-    """A submitit job: its runs, one after another. ``Checkpointable``'s requeue resubmits
-    it with the same runs, which then skip what finished and resume what did not.
+    """A submitit job: its runs, one after another. ``Checkpointable``'s requeue resubmits it with the same runs, which
+    then skip what finished and resume what did not.
 
-    submitit's requeue handler runs on the scheduler's pre-emption signal (SLURM's warning before
-    a time limit or a pre-emption; the local controller's before its time-out) and exits at once,
-    wherever training is. While a run trains, the signal first stops it with a checkpoint (its
-    trainer handles it like SIGTERM); then it is raised again for submitit, which requeues the job.
-    Without this, the requeued run resumed from its last interval checkpoint (up to
-    ``trainer.checkpoint_interval`` steps lost). (submitit leaves this to the job; hand-written.)
+    submitit's requeue handler runs on the scheduler's pre-emption signal (SLURM's warning before a time limit or a
+    pre-emption; the local controller's before its time-out) and exits at once, wherever training is. While a run
+    trains, the signal first stops it with a checkpoint (its trainer handles it like SIGTERM), from which the requeued
+    run resumes; then it is raised again for submitit, which requeues the job. (submitit leaves this to the job;
+    hand-written.)
     """
 
     def __call__(self, runs: list[Run], sweep: Sweep) -> list[str]:
-        # First, so that no signal falls between submitit's handlers (which ignore SIGTERM) and these:
-        # a signal while a run trains stops it there (its trainer's handler, a checkpoint); one while
-        # it loads stops it before its first step; one in its final evaluation lets it finish; no next
-        # run starts. Denormals are flushed before any torch work, so torch's worker threads inherit
-        # it; as they were after (the debug cluster runs jobs in the caller's process).
+        # First, so that no signal falls between submitit's handlers (which ignore SIGTERM) and these: a signal while a
+        # run trains stops it there (its trainer's handler, a checkpoint); one while it loads stops it before its first
+        # step; one in its final evaluation lets it finish; no next run starts. Denormals are flushed before any torch
+        # work (torch's worker threads inherit it) and restored after (the debug cluster runs jobs in the caller's
+        # process).
         with StopOnSignal() as stop, flushed_denormals(apply(PQLConfig(), list(sweep.base)).trainer.flush_denormal):
-            preemption = _requeue_signal()
+            preemption = submitit_requeue_signal()
             stop_signals = (*STOP_SIGNALS, *([preemption] if preemption else []))
             done = []
             for run in runs:
@@ -228,27 +228,12 @@ class SweepJob(submitit.helpers.Checkpointable):
         raise interrupted  # a handler that neither requeued nor exited
 
 
-def _requeue_signal() -> signal.Signals | None:
-    """The signal that submitit's requeue handler is installed for in this process (a submitit job's
-    task: SIGUSR2 unless ``SUBMITIT_PREEMPT_SIGNAL`` says otherwise), or None."""
-    from submitit.core.job_environment import SignalHandler
-
-    for number in signal.valid_signals():
-        handler = signal.getsignal(number)
-        if getattr(handler, "__func__", None) is SignalHandler.checkpoint_and_try_requeue:
-            return signal.Signals(number)
-    return None
-
-
 def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: int = 1, partition: str | None = None,
            gpus_per_job: int = 0, cpus_per_job: int | None = None, time_limit_min: int = 24 * 60,
            array_parallelism: int = 64, slurm_options: dict | None = None) -> list:
-    """Submits the runs without a result; returns submitit jobs (``job.result()`` waits).
-
-    ``slurm``: one job per run, an array of at most ``array_parallelism`` running at once.
-    ``local``: ``parallel`` processes, each training its share of the runs in turn.
-    ``debug``: one job, run in this process when its result is asked for.
-    """
+    """Submits the runs without a result; returns submitit jobs (``job.result()`` waits). ``slurm``: one job per run, an
+    array of at most ``array_parallelism`` running at once; ``local``: ``parallel`` processes, each training its share
+    of the runs in turn; ``debug``: one job, run in this process when its result is asked for."""
     if cluster not in CLUSTERS:
         raise ValueError(f"cluster {cluster!r} is not one of {', '.join(CLUSTERS)}")
     if parallel < 1:
@@ -273,11 +258,10 @@ def submit(runs: list[Run], sweep: Sweep, *, cluster: str = "local", parallel: i
 
 @contextlib.contextmanager
 def _sigint_inheritable(enabled: bool):
-    """Started in the background (``nohup``, ``&``), this process ignores SIGINT, and so would
-    submitit's local controller it spawns: ``job.cancel()`` (a SIGINT) would then do nothing
-    and the run would train to the end. A Python-level handler here resets to the default in
-    the child at exec, so the controller and its task get SIGINT back. (Neither submitit nor
-    torchrl does this; hand-written.)"""
+    """Started in the background (``nohup``, ``&``), this process ignores SIGINT, and so would submitit's local
+    controller it spawns: ``job.cancel()`` (a SIGINT) would then do nothing and the run would train to the end. A
+    Python-level handler here resets to the default in the child at exec, so the controller and its task get SIGINT
+    back. (Neither submitit nor torchrl does this; hand-written.)"""
     if not enabled or threading.current_thread() is not threading.main_thread() \
             or signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
         yield
@@ -292,22 +276,14 @@ def _sigint_inheritable(enabled: bool):
 def wait(jobs: list, *, linger_s: float = 60.0) -> list:
     """Each job's result, in order (``job.result()``, which raises if a run failed).
 
-    A SIGINT or SIGTERM to this process while it waits stops the local jobs and keeps their work:
-    each job's controller gets one SIGTERM, which it forwards to its run (which writes a checkpoint
-    and stops), and they are waited for; then :class:`~torchrl_pql.hooks.Interrupted` says how each
-    stopped. submitit starts local controllers to outlive this process, so without it they would
-    train on, unseen. SLURM jobs are left to the scheduler (``scancel``). (Neither submitit nor
-    torchrl does this; hand-written.)
-
-    Ctrl-C in a terminal (a SIGINT to the whole process group) also reaches the controllers, and
-    submitit's controller answers a SIGINT by forwarding it and killing its run one second later: a
-    run that is training usually writes its checkpoint in that second; one that is evaluating, or
-    slower to save, resumes from its previous checkpoint (checkpoints are written atomically).
-    ``kill <pid>`` (SIGTERM) has no such limit.
-
-    A local job's result is readable before its run's process and controller have exited; this
-    returns, or raises after a signal, only once they have (or ``linger_s`` later, with a warning
-    naming those still running), so a sweep that has exited leaves no process behind.
+    A SIGINT or SIGTERM while it waits stops the local jobs and keeps their work: each controller gets one SIGTERM,
+    which it forwards to its run (a checkpoint, then a stop); once all have stopped,
+    :class:`~torchrl_pql.signals.Interrupted` says how each did. submitit's local controllers outlive this process by
+    design, and neither submitit nor torchrl stops them (hand-written). SLURM jobs are left to the scheduler
+    (``scancel``). A Ctrl-C in a terminal also reaches the controllers, and submitit's kills its run one second after a
+    SIGINT, so a run evaluating then resumes from its previous checkpoint (upstream: a grace period in submitit's
+    ``Controller.kill_tasks``); ``kill <pid>`` has no such limit. It returns (or raises) once the local runs and
+    controllers have exited, or ``linger_s`` later with a warning naming them.
     """
     local = [job for job in jobs if isinstance(job, submitit.LocalJob)]
     if not local or threading.current_thread() is not threading.main_thread():

@@ -9,43 +9,36 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-WEIGHTINGS = ("paper", "importance", "none")
+from torchrl_pql.options import WEIGHTINGS
 
 
 class BetaTimeSampler(TensorDictModuleBase):
     """Draws flow times ``t ~ Beta(alpha, beta)`` and their loss weights.
 
-    PQL replaces FQL's uniform flow time by ``t ~ Beta(a, a)`` (``a = 3`` in the
-    paper, Table 7) and weights the behaviour-cloning term of each sample:
+    PQL replaces FQL's uniform flow time by ``t ~ Beta(a, a)`` (``a = 3`` in the paper, Table 7) and weights the
+    behaviour-cloning term of each sample:
 
-    - ``"paper"``: ``w_t = t / (1 - t) * pdf(t)`` (eq. 11, Algorithm 1 line 9).
-      For ``alpha = beta = 3`` this is ``30 t^3 (1 - t)``, bounded by about 3.2,
-      with mean about 1.79 under Beta(3, 3). It is bounded whenever ``beta >= 2``.
-    - ``"importance"``: ``w_t = 1 / pdf(t)``, the weight of Proposition 1 that
-      makes the Beta-sampled loss an unbiased estimate of the uniform-time one.
-      Its variance is infinite for ``alpha >= 2`` or ``beta >= 2`` (rare draws
-      near 0 or 1 get very large weights): a diagnostic more than a default.
+    - ``"paper"``: ``w_t = t / (1 - t) * pdf(t)`` (eq. 11, Algorithm 1 line 9), bounded whenever ``beta >= 2``. For
+      ``alpha = beta = 3`` this is ``30 t^3 (1 - t)``, bounded by about 3.2, with mean about 1.79 under Beta(3, 3).
+    - ``"importance"``: ``w_t = 1 / pdf(t)``, the weight of Proposition 1 that makes the Beta-sampled loss an unbiased
+      estimate of the uniform-time one. Its variance is infinite for ``alpha >= 2`` or ``beta >= 2`` (rare draws near 0
+      or 1 get very large weights): a diagnostic more than a default.
     - ``"none"``: ``w_t = 1``.
 
-    ``alpha = beta = 1`` draws FQL's uniform time; FQL's unweighted loss is
-    ``weighting="none"`` (the ``"paper"`` weight is then ``t / (1 - t)``).
-    With ``"paper"`` and ``beta < 2`` the weight is unbounded near ``t = 1``
-    and a warning is issued. Samples are kept in the
-    open interval: a draw that float32 rounds to exactly 0 or 1 is moved to
-    ``eps`` or ``1 - eps`` (``eps`` the dtype's machine epsilon), so the
-    ``"paper"`` weight stays finite.
+    ``alpha = beta = 1`` draws FQL's uniform time; FQL's unweighted loss is ``weighting="none"`` (the ``"paper"`` weight
+    is then ``t / (1 - t)``). With ``"paper"`` and ``beta < 2`` the weight is unbounded near ``t = 1`` and a warning is
+    issued. Samples are kept in the open interval: a draw that float32 rounds to exactly 0 or 1 is moved to ``eps`` or
+    ``1 - eps`` (``eps`` the dtype's machine epsilon), so the ``"paper"`` weight stays finite.
 
     Args:
         alpha (float, optional): first Beta parameter. Defaults to 3.
         beta (float, optional): second Beta parameter; ``None`` means ``alpha``.
-        weighting (str, optional): ``"paper"``, ``"importance"`` or ``"none"``.
-            Defaults to ``"paper"``.
+        weighting (str, optional): ``"paper"``, ``"importance"`` or ``"none"``. Defaults to ``"paper"``.
 
     Keyword Args:
-        time_key (NestedKey, optional): where :meth:`forward` writes times.
-            Defaults to ``("fql", "time")``, the time key of FQLLoss and PQLLoss.
-        weight_key (NestedKey, optional): where :meth:`forward` writes weights.
-            Defaults to ``("fql", "time_weight")``.
+        time_key (NestedKey, optional): where :meth:`forward` writes times. Defaults to ``("fql", "time")``, the time
+            key of FQLLoss and PQLLoss.
+        weight_key (NestedKey, optional): where :meth:`forward` writes weights. Defaults to ``("fql", "time_weight")``.
 
     Examples:
         >>> sampler = BetaTimeSampler(3.0)

@@ -1,24 +1,23 @@
-"""One update per step, TorchRL's way: loss, backward, optimizer step and target update in one
-function, compiled, captured in a CUDA graph on a GPU, with no host synchronisation.
+"""One update per step, TorchRL's way: loss, backward, optimizer step and target update in one function, compiled,
+captured in a CUDA graph on a GPU, with no host synchronisation.
 
-torchrl's own recipes (``sota-implementations/iql/iql_offline.py``, SAC, TD3) write the update
-this way; :func:`make_update` is that function for any torchrl loss, plus the guarantee that no
-NaN or infinity reaches the parameters, checked on the device:
+torchrl's recipes (``sota-implementations/iql/iql_offline.py``, SAC, TD3) write it this way; :func:`make_update` is that
+function for any torchrl loss, plus the guarantee that no NaN or infinity reaches the parameters, checked on the device:
 
-- each step computes, on the device, whether every ``loss_*`` term and the gradient norm are
-  finite, and hands the answer to the fused Adam(W) kernel as its ``found_inf`` (as
-  ``torch.amp.GradScaler`` does): a non-finite step changes no parameter and no optimizer state;
+- each step computes, on the device, whether every ``loss_*`` term and the gradient norm are finite, and hands the
+  answer to the fused Adam(W) kernel as its ``found_inf`` (as ``torch.amp.GradScaler`` does): a non-finite step changes
+  no parameter and no optimizer state;
 - the first such step, its term and the terms' values are recorded on the device;
-- the host reads that record only at a boundary (:meth:`Update.check`: a log row, a checkpoint,
-  the end), one synchronisation, and raises :class:`NonFiniteError` naming
-  the step and the term.
-
-Between boundaries nothing reads a tensor on the host (``tests/test_update.py`` counts it).
+- the host reads that record only at a boundary (:meth:`Update.check`: a log row, a checkpoint, the end), one
+  synchronisation, and raises :class:`NonFiniteError` naming the step and the term; between boundaries nothing reads a
+  tensor on the host (``tests/test_update.py`` counts it).
 """
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+
+from torchrl_pql.options import SCOPES
 
 
 class NonFiniteError(RuntimeError):
@@ -31,13 +30,12 @@ GRAD_NORM = "gradient norm"
 class Update:
     """``update(batch) -> TensorDict`` of the loss outputs (detached) and ``grad_norm``.
 
-    Built by :func:`make_update`; see there. The guard's record is device state:
-    ``step`` counts the updates (set it with :meth:`start_at`), ``first_bad_step`` is the
-    1-based step of the first non-finite update (0: none yet).
+    Built by :func:`make_update`; see there. The guard's record is device state: ``step`` counts the updates (set it
+    with :meth:`start_at`), ``first_bad_step`` is the 1-based step of the first non-finite update (0: none yet).
     """
 
     def __init__(self, loss, optimizer, target_updater, *, compile: bool, mode: str, cudagraphs: bool,
-                 warmup: int, scope: str) -> None:
+                 cudagraph_warmup: int, scope: str) -> None:
         self.loss, self.optimizer, self.target_updater = loss, optimizer, target_updater
         self._forward = torch.compile(loss, mode=mode) if compile and scope == "loss" else loss
         self.keys = [key for key in loss.out_keys if key.startswith("loss")]
@@ -51,14 +49,14 @@ class Update:
             # The fused Adam(W) kernel skips its whole update (parameters, moments, step count) where
             # found_inf is 1: the optimizer reads this attribute at each step, as GradScaler sets it.
             optimizer.found_inf = torch.zeros((), device=device)
-        self.compiled, self.cudagraphs, self.warmup = compile, cudagraphs, warmup
+        self.compiled, self.cudagraphs, self.cudagraph_warmup = compile, cudagraphs, cudagraph_warmup
         function = self._update
         if compile and scope == "update":
             function = torch.compile(function, mode=mode)
         if cudagraphs:
             from tensordict.nn import CudaGraphModule
 
-            function = CudaGraphModule(function, warmup=warmup)
+            function = CudaGraphModule(function, warmup=cudagraph_warmup)
         self._function = function
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
@@ -108,17 +106,16 @@ class Update:
         raise NonFiniteError(f"step {step}: {name} is [{value}] (not finite); "
                              f"the weights are those after step {step - 1} (no optimizer step was taken from it on)")
 
-    def warm_up(self, batch: TensorDictBase, calls: int | None = None) -> str | None:
-        """Compiles (and, with CUDA graphs, captures) the update on ``batch`` before training, and
-        leaves no trace: the parameters, the optimizer's state, the guard and torch's RNG are as
-        before, in place (a captured graph keeps pointing at the same tensors).
+    def precompile(self, batch: TensorDictBase, calls: int | None = None) -> str | None:
+        """Compiles (and, with CUDA graphs, captures) the update on ``batch`` before training, and leaves no trace: the
+        parameters, the optimizer's state, the guard and torch's RNG are as before, in place (a captured graph keeps
+        pointing at the same tensors).
 
-        ``calls`` defaults to one eager, two compiled, or the CUDA graph's warm-up plus its capture. If inductor
-        cannot build (no C++ compiler, say), the update falls back to eager and the reason is
-        returned; otherwise None.
+        ``calls`` defaults to one eager, two compiled, or the CUDA graph's warm-up plus its capture. If inductor cannot
+        build (no C++ compiler, say), the update falls back to eager and the reason is returned; otherwise None.
         """
         # two calls when compiling: the first goes through the optimizer's state-making branch
-        calls = calls or (self.warmup + 2 if self.cudagraphs else 2 if self.compiled else 1)
+        calls = calls or (self.cudagraph_warmup + 2 if self.cudagraphs else 2 if self.compiled else 1)
         params = {key: value.clone() for key, value in self.loss.state_dict(keep_vars=True).items()}
         guard = [t.clone() for t in (self.step, self.first_bad_step, self.first_bad_term, self.first_bad_values)]
         before = {id(p): {k: v.clone() for k, v in state.items()} for p, state in self.optimizer.state.items()}
@@ -148,37 +145,29 @@ class Update:
         return reason
 
 
-SCOPES = ("loss", "update")
-
-
 def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compile: bool = True,
-                mode: str = "default", cudagraphs: bool = False, warmup: int = 50, scope: str = "update") -> Update:
-    """One training update as one function: ``update(batch)`` does ``zero_grad``, the loss, the
-    backward of the sum of its ``loss_*`` terms, the optimizer step and ``target_updater.step()``,
-    and returns the detached loss outputs plus ``grad_norm``.
+                mode: str = "default", cudagraphs: bool = False, cudagraph_warmup: int = 50, scope: str = "update") -> Update:
+    """One training update as one function: ``update(batch)`` does ``zero_grad``, the loss, the backward of the sum of
+    its ``loss_*`` terms, the optimizer step and ``target_updater.step()``, and returns the detached loss outputs plus
+    ``grad_norm``. No update reads a tensor on the host; :meth:`Update.check`, called at a boundary (a log row, a
+    checkpoint), raises on the first non-finite step, named.
 
     Args:
         loss: a torchrl ``LossModule`` (:class:`~torchrl_pql.PQLLoss`, torchrl's ``FQLLoss``, ...).
-        optimizer: over the loss's parameters. With ``fused=True`` Adam or AdamW (what
-            ``torchrl-pql`` builds), a non-finite step is skipped on the device; other optimizers
-            read one flag on the host per step.
+        optimizer: over the loss's parameters. With ``fused=True`` Adam or AdamW (what ``torchrl-pql`` builds), a
+            non-finite step is skipped on the device; other optimizers read one flag on the host per step.
         target_updater: torchrl's ``SoftUpdate`` (or any object with ``step()``).
 
     Keyword Args:
         compile (bool): ``torch.compile`` it. Defaults to True.
         mode (str): the compile mode. Defaults to ``"default"``.
-        scope (str): what is compiled. ``"update"``: the whole function (TorchRL's recipes;
-            dynamo splits it at the backward and around the optimizer, and the finite checks fuse
-            into the post-backward graph); ``"loss"``: the loss forward alone (AOT compiles its
-            backward), the rest eager. On the 2-core CPU the two measured level
-            (``benchmarks/speed.py --grid scope``); on a GPU ``cudagraphs=True`` captures the whole
-            function either way. Defaults to ``"update"``.
-        cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the
-            optimizer with ``capturable=True``). Defaults to False.
-        warmup (int): eager calls before a CUDA graph is captured. Defaults to 50.
-
-    No update reads a tensor on the host; call :meth:`Update.check` at a boundary (a log row,
-    a checkpoint) to raise on the first non-finite step, named.
+        scope (str): what is compiled. ``"update"``: the whole function (TorchRL's recipes; dynamo splits it at the
+            backward and around the optimizer, and the finite checks fuse into the post-backward graph); ``"loss"``: the
+            loss forward alone (AOT compiles its backward), the rest eager (``benchmarks/speed.py --grid scope`` times
+            the two); on a GPU ``cudagraphs=True`` captures the whole function either way. Defaults to ``"update"``.
+        cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the optimizer with
+            ``capturable=True``). Defaults to False.
+        cudagraph_warmup (int): eager calls before a CUDA graph is captured. Defaults to 50.
     """
     if scope not in SCOPES:
         raise ValueError(f"make_update: scope must be one of {SCOPES}, got {scope!r}")
@@ -189,7 +178,7 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
         if not all(group.get("capturable") and group.get("fused") for group in optimizer.param_groups):
             raise ValueError("make_update: cudagraphs=True needs a fused optimizer built with capturable=True "
                              "(a non-fused one reads its finite check on the host, which a CUDA graph cannot capture)")
-    return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, warmup=warmup,
+    return Update(loss, optimizer, target_updater, compile=compile, mode=mode, cudagraphs=cudagraphs, cudagraph_warmup=cudagraph_warmup,
                   scope=scope)
 
 

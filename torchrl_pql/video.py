@@ -1,17 +1,19 @@
-"""Videos of the policy: evaluation episodes rendered by the environment itself (MuJoCo
-offscreen, through torchrl's ``PixelRenderTransform``), one file per episode, named with its
-success and return.
+"""Videos of the policy: evaluation episodes rendered by the environment itself (MuJoCo offscreen, through torchrl's
+``PixelRenderTransform``), one file per episode, named with its success and return.
 
-Files are mp4 through imageio's FFmpeg writer (``pip install "torchrl_pql[video]"``, which
-brings its own FFmpeg), else gif through torchrl's Pillow writer (``torchrl.render.video``),
-said once. Written here, not taken from torchrl: its ``VideoRecorder`` hands frames to a logger
-whose mp4 writer needs torchcodec and FFmpeg's libraries on the system, and a file named by its
-episode's outcome can only be written once the episode has ended.
+Files are mp4 through imageio's FFmpeg writer (``pip install "torchrl_pql[video]"``, which brings its own FFmpeg), else
+gif through torchrl's Pillow writer (``torchrl.render.video``), said once. Written here, not taken from torchrl: its
+``VideoRecorder`` hands frames to a logger whose mp4 writer needs torchcodec and FFmpeg's libraries on the system, and a
+file named by its episode's outcome can only be written once the episode has ended.
 """
 from __future__ import annotations
 
 import importlib.util
 import pathlib
+
+from torchrl_pql.extras import require
+
+require("train", "torchrl_pql.video")
 
 import gymnasium
 import numpy as np
@@ -27,9 +29,8 @@ FPS = 20  # OGBench's control rate (0.05 s a step)
 
 
 class QuickShadows(gymnasium.Wrapper):
-    """A 1024-pixel shadow map and no multisampling for MuJoCo's offscreen frames, set at each
-    reset (OGBench compiles its model there): a CPU draws a frame 2.7x faster than at OGBench's
-    4096 and 4 samples, with the same picture at this size (``benchmarks/render.py``)."""
+    """A 1024-pixel shadow map and no multisampling for MuJoCo's offscreen frames, set at each reset (OGBench compiles its
+    model there): faster on a CPU than OGBench's 4096 and 4 samples, the same picture at this size (benchmarks/render.py)."""
 
     def reset(self, **kwargs):
         out = self.env.reset(**kwargs)
@@ -45,10 +46,9 @@ def check_video(episodes: int, size: int) -> None:
 
 def render_episodes(actor_network, dataset: OfflineDataset, *, episodes: int = 4, seed: int = 0,
                     size: int = SIZE) -> list[dict]:
-    """``episodes`` episodes of the one-step policy (fresh noise per step from a generator seeded
-    ``seed``, as :func:`~torchrl_pql.evaluate.evaluate` runs it; the first is the first episode
-    ``evaluate`` plays with that seed), each as ``{"frames": uint8 [steps + 1, size, size, 3],
-    "return": float, "success": bool | None}``."""
+    """``episodes`` episodes of the one-step policy (fresh noise per step from a generator seeded ``seed``, as
+    :func:`~torchrl_pql.evaluate.evaluate` runs it; the first is the first episode ``evaluate`` plays with that seed),
+    each as ``{"frames": uint8 [steps + 1, size, size, 3], "return": float, "success": bool | None}``."""
     check_video(episodes, size)
     headless_mujoco_gl()
     env, max_steps = make_torchrl_env(dataset, seed=seed, wrappers=[QuickShadows], render_mode="rgb_array",
@@ -71,8 +71,8 @@ def render_episodes(actor_network, dataset: OfflineDataset, *, episodes: int = 4
 
 
 def write_video(frames, path: pathlib.Path, *, fps: float = FPS) -> pathlib.Path:
-    """``frames`` (uint8 [T, H, W, 3]) as ``path`` + ".mp4" (imageio's FFmpeg writer, where
-    ``imageio-ffmpeg`` is installed) or else + ".gif" (torchrl's Pillow writer); returns the path written."""
+    """``frames`` (uint8 [T, H, W, 3]) as ``path`` + ".mp4" (imageio's FFmpeg writer, where ``imageio-ffmpeg`` is
+    installed) or else + ".gif" (torchrl's Pillow writer); returns the path written."""
     frames = np.asarray(frames, dtype=np.uint8)
     if importlib.util.find_spec("imageio_ffmpeg") is not None:
         import imageio.v2 as imageio
@@ -87,9 +87,8 @@ def write_video(frames, path: pathlib.Path, *, fps: float = FPS) -> pathlib.Path
 
 def record(actor_network, dataset: OfflineDataset, directory, *, episodes: int = 4, seed: int = 0,
            size: int = SIZE, prefix: str = "", log=print) -> tuple[list[pathlib.Path], list[torch.Tensor]]:
-    """Renders ``episodes`` episodes (:func:`render_episodes`) into ``directory``, one file each:
-    ``<prefix>episode-<i>_success-<0|1>_return<+r>.mp4`` (``success`` only where the environment
-    reports one); returns the paths and each episode's frames."""
+    """Renders ``episodes`` episodes (:func:`render_episodes`) into ``directory``, one file each,
+    ``<prefix>episode-<i>_success-<0|1>_return<+r>.mp4`` (``success`` if the env reports one); returns paths and frames."""
     rendered = render_episodes(actor_network, dataset, episodes=episodes, seed=seed, size=size)
     directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

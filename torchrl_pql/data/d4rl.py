@@ -13,14 +13,14 @@ from tensordict import TensorDict
 
 from torchrl_pql._compat import CheckedD4RLExperienceReplay, environment_restored
 from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, to_unit_actions, transitions, validate_transitions
-
+from torchrl_pql.extras import require
 
 # D4RL's gym-mujoco environments and the Gymnasium environment each evaluates on (see load_d4rl).
 D4RL_ENVS = {"halfcheetah": "HalfCheetah-v4", "hopper": "Hopper-v4", "walker2d": "Walker2d-v4"}
 D4RL_LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# D4RL's normalized-score references, (REF_MIN_SCORE, REF_MAX_SCORE) of d4rl/infos.py, the same
-# for every level. Written here: D4RL itself needs gym < 0.25 and mujoco-py (MuJoCo 2.1's binaries,
-# on no package index), so it is not a dependency, and neither torchrl nor Minari ships these numbers.
+# D4RL's normalized-score references, (REF_MIN_SCORE, REF_MAX_SCORE) of d4rl/infos.py, the same for every level. Written
+# here: D4RL itself needs gym < 0.25 and mujoco-py (MuJoCo 2.1's binaries, on no package index), so it is not a
+# dependency, and neither torchrl nor Minari ships these numbers.
 D4RL_REF_SCORES = {"halfcheetah": (-280.178953, 12135.0), "hopper": (-20.272305, 3234.3), "walker2d": (1.629008, 4592.3)}
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 
@@ -46,16 +46,15 @@ def make_d4rl_env(env: str, **kwargs):
 
 
 def unflagged_ends(next_obs: np.ndarray, following: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Rows that end an episode without a terminal or timeout flag: their next observation
-    is not the following row's observation (``following[i]``), though ``ends[i]`` is False.
-    "Not" means more than 1e-6 apart in Euclidean norm, FQL's test in its ``get_dataset``."""
+    """Rows that end an episode without a terminal or timeout flag: their next observation is not the following row's
+    observation (``following[i]``), though ``ends[i]`` is False. "Not" means more than 1e-6 apart in Euclidean norm,
+    FQL's test in its ``get_dataset``."""
     return ~ends & (np.linalg.norm(next_obs.astype(np.float64) - following, axis=-1) > 1e-6)
 
 
 def check_d4rl_file(raw: TensorDict, where: str, observation_shape: tuple, action_shape: tuple) -> None:
-    """Checks a D4RL file's contents (TorchRL's TensorDict of it) before TorchRL reads them:
-    its keys, their lengths, shapes and values (``next_observations`` too, when the file
-    has it: it must have the observations' shape)."""
+    """Checks a D4RL file's contents (TorchRL's TensorDict of it) before TorchRL reads them: its keys, their lengths,
+    shapes and values (``next_observations`` too, when the file has it: it must have the observations' shape)."""
     missing = [key for key in D4RL_KEYS if key not in raw.keys()]
     if missing:
         raise DatasetError(f"{where}: missing key(s) {missing}; it has {sorted(raw.keys())}")
@@ -69,38 +68,31 @@ def check_d4rl_file(raw: TensorDict, where: str, observation_shape: tuple, actio
 
 
 def load_d4rl(name: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
-    """Loads a D4RL gym-mujoco v2 dataset with TorchRL's ``D4RLExperienceReplay``
-    (``direct_download=True``: D4RL's hdf5 file from its URL, memory-mapped under
-    ``<root>/<name>``), as the reference FQL reads it, ``d4rl.qlearning_dataset(env)``
-    with ``terminate_on_end=False``:
+    """Loads a D4RL gym-mujoco v2 dataset with TorchRL's ``D4RLExperienceReplay`` (``direct_download=True``: D4RL's hdf5
+    file from its URL, memory-mapped under ``<root>/<name>``), as the reference FQL reads it,
+    ``d4rl.qlearning_dataset(env)`` with ``terminate_on_end=False``:
 
-    - Rows whose ``timeouts`` flag is set are dropped: the step limit cut the episode
-      there, so the row has no following observation (TorchRL keeps them, with
-      ``("next", "truncated")`` set and the next observation zeroed).
+    - Rows whose ``timeouts`` flag is set are dropped: the step limit cut the episode there, so the row has no following
+      observation (TorchRL keeps them, with ``("next", "truncated")`` set and the next observation zeroed).
     - The file's last row is dropped (TorchRL does; qlearning_dataset has no row after it).
-    - The next observation: TorchRL takes the file's ``next_observations``, qlearning_dataset
-      the following row's observation. They agree at every row inside an episode. Where
-      they differ at a row with neither flag, an episode ended there unflagged (the join
-      of medium-expert's two halves is where that can happen): qlearning_dataset would
-      pair the row with another episode's observation, so the file's next observation is
-      kept, the row ends its episode, and the summary counts such rows. At a terminal
-      row TorchRL's next observation is zeros where qlearning_dataset has the next
-      episode's first observation; the mask ``1 - terminals`` multiplies either away.
-    - ``terminated`` is the file's ``terminals`` (mask ``1 - terminals``) and the reward the
-      file's ``rewards``, unchanged; ``done`` is ``terminated`` (no timeout row is left).
+    - The next observation: TorchRL takes the file's ``next_observations``, qlearning_dataset the following row's
+      observation; they agree at every row inside an episode. A row with neither flag where they differ ends an episode
+      unflagged (as at the join of medium-expert's two halves): qlearning_dataset would pair it with another episode's
+      observation, so the file's next observation is kept, the row ends its episode, and the summary counts such rows.
+      At a terminal row TorchRL's next observation is zeros where qlearning_dataset has the next episode's first one;
+      the mask ``1 - terminals`` multiplies either away.
+    - ``terminated`` is the file's ``terminals`` (mask ``1 - terminals``) and the reward the file's ``rewards``,
+      unchanged; ``done`` is ``terminated`` (no timeout row is left).
 
-    ``episode`` numbers the file's episodes (each ends at a terminal, timeout or unflagged end).
-    Actions are mapped from the environment's bounds (already [-1, 1]) and clipped, as
-    everywhere. The file's keys, lengths, shapes and values are checked before TorchRL
-    reads it, and a bad one stops with the file and key named.
+    ``episode`` numbers the file's episodes (each ends at a terminal, timeout or unflagged end). Actions are mapped from
+    the environment's bounds (already [-1, 1]) and clipped, as everywhere. :func:`check_d4rl_file` checks the file first.
 
-    Evaluation runs on Gymnasium's ``HalfCheetah-v4``, ``Hopper-v4`` or ``Walker2d-v4``
-    with 1000-step episodes. D4RL's data and environments are gym's mujoco-py ones (its
-    v2/v3 environments, which share model, reward and termination); Gymnasium's v4 is v3
-    on the ``mujoco`` bindings, while v5 changed models and rewards (Walker2d's right foot
-    friction, Hopper's reward on the unhealthy step). Scores are normalized by D4RL's
-    references (:data:`D4RL_REF_SCORES`).
+    Evaluation runs on Gymnasium's ``HalfCheetah-v4``, ``Hopper-v4`` or ``Walker2d-v4`` with 1000-step episodes. D4RL's
+    data and environments are gym's mujoco-py ones (its v2/v3 environments, which share model, reward and termination);
+    Gymnasium's v4 is v3 on the ``mujoco`` bindings, while v5 changed models and rewards (Walker2d's right foot
+    friction, Hopper's reward on the unhealthy step). Scores are normalized by D4RL's references, :data:`D4RL_REF_SCORES`.
     """
+    require("minari", "d4rl: datasets")
     from torchrl.data.datasets.d4rl_infos import D4RL_DATASETS
 
     env_name = parse_d4rl_name(name)

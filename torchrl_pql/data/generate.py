@@ -1,24 +1,18 @@
 """Regenerates OGBench manipulation "play" datasets by OGBench's published procedure.
 
-The procedure (OGBench's ``generate_manipspace`` script, which the ``ogbench``
-package does not ship) is rebuilt here on the package's own environments and
-scripted plan oracles:
+The procedure (OGBench's ``generate_manipspace`` script, which the ``ogbench`` package does not ship) is rebuilt here on
+the package's own environments and scripted plan oracles:
 
-- ``gymnasium.make(env, terminate_at_goal=False, mode="data_collection",
-  max_episode_steps=1001)``;
-- plan oracles with ``noise=0.1, noise_smoothing=0.5``, picked by
-  ``info["privileged/target_task"]``; actions clipped to [-1, 1];
-- when the oracle is done, ``set_new_target(p_stack=...)`` gives the next task
-  (``p_stack`` 0 for cube-single, U(0, 0.25) per episode for cube-double, 0.5
-  otherwise);
-- per step: observation, action, terminal (episode end), ``prev_qpos``,
-  ``prev_qvel`` and ``prev_button_states`` (scene, puzzle);
+- ``gymnasium.make(env, terminate_at_goal=False, mode="data_collection", max_episode_steps=1001)``;
+- plan oracles (``noise=0.1, noise_smoothing=0.5``) picked by ``info["privileged/target_task"]``; actions clipped to [-1, 1];
+- when the oracle is done, ``set_new_target(p_stack=...)`` gives the next task (``p_stack`` 0 for cube-single,
+  U(0, 0.25) per episode for cube-double, 0.5 otherwise);
+- per step: observation, action, terminal (episode end), ``prev_qpos``, ``prev_qvel``, ``prev_button_states`` (scene, puzzle);
 - scene only: an episode whose block leaves the table region is redone;
-- ``N`` training and ``max(N // 10, 1)`` validation episodes, saved with
-  ``np.savez_compressed`` (float32; terminals bool; button states int64).
+- ``N`` training and ``max(N // 10, 1)`` validation episodes, saved with ``np.savez_compressed`` (float32, bool
+  terminals, int64 button states).
 
-Each episode is seeded from ``(seed, episode index)`` alone, so a file depends
-on the seed and the episode count but not on the number of processes.
+Each episode is seeded from ``(seed, episode index)`` alone: a file depends on seed and episode count, not on ``workers``.
 """
 from __future__ import annotations
 
@@ -31,10 +25,12 @@ from collections import defaultdict
 import numpy as np
 
 from torchrl_pql.data.ogbench import REGENERATED, validation_path
+from torchrl_pql.extras import require
+from torchrl_pql.options import GENERATED_EPISODES
 
 ENVS = REGENERATED  # the environments whose play datasets this module makes
 MAX_EPISODE_STEPS = 1001
-DEFAULT_EPISODES = 1000
+DEFAULT_EPISODES = GENERATED_EPISODES
 
 _worker_env = None
 _worker_oracles = None
@@ -46,6 +42,7 @@ def dataset_filename(env: str, episodes: int = DEFAULT_EPISODES) -> str:
 
 
 def _make_env_and_oracles(env_name: str):
+    require("ogbench", "torchrl-pql generate")
     import gymnasium
     import ogbench  # noqa: F401  (registers the environments)
     from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
@@ -146,8 +143,7 @@ def generate_dataset(
 ) -> pathlib.Path:
     """Generates ``episodes`` training and ``max(episodes // 10, 1)`` validation episodes.
 
-    Returns the training file's path (the validation file sits beside it with
-    ``-val.npz``). An existing file is kept unless ``overwrite``.
+    Returns the training file's path (the validation file is its ``-val.npz``); an existing file is kept unless ``overwrite``.
     """
     if env not in ENVS:
         raise ValueError(f"generate: unknown environment {env!r}; choose one of {list(ENVS)}")

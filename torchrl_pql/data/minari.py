@@ -10,13 +10,13 @@ from torchrl.data.datasets import load_dataset as torchrl_load_dataset
 
 from torchrl_pql._compat import import_gymnasium_robotics, quiet_hub_retries, repair_minari_storage
 from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, to_unit_actions, transitions, validate_transitions
+from torchrl_pql.extras import require
 
 
 def observation_order(observation) -> list[tuple[str, ...]]:
-    """The key paths of a (nested) dict observation in the fixed order it is flattened:
-    at every level ``observation`` first, then the other keys sorted. D4RL AntMaze's
-    ``{observation, achieved_goal, desired_goal}`` becomes ``observation`` (the ant's
-    state), ``achieved_goal`` (its x, y), ``desired_goal`` (the goal's x, y). A flat
+    """The key paths of a (nested) dict observation in the fixed order it is flattened: at every level ``observation``
+    first, then the other keys sorted. D4RL AntMaze's ``{observation, achieved_goal, desired_goal}`` becomes
+    ``observation`` (the ant's state), ``achieved_goal`` (its x, y), ``desired_goal`` (the goal's x, y). A flat
     observation is the single path ``()``."""
     if not isinstance(observation, dict):
         return [()]
@@ -25,8 +25,8 @@ def observation_order(observation) -> list[tuple[str, ...]]:
 
 
 def _minari_arrays(dataset) -> tuple[dict, list[tuple[str, ...]]]:
-    """Reads every episode with Minari itself, in episode-id order: TorchRL's keys
-    (observations per key path of :func:`observation_order`) to arrays, and the order."""
+    """Reads every episode with Minari itself, in episode-id order: TorchRL's keys (observations per key path of
+    :func:`observation_order`) to arrays, and the order."""
     where = f"minari:{dataset.spec.dataset_id}"
     parts: dict = {}
     order = None
@@ -61,11 +61,10 @@ def _recover_minari_env(dataset, **kwargs):
 def load_minari(dataset_id: str, *, root: pathlib.Path, download: bool = True) -> OfflineDataset:
     """Loads a Minari dataset through TorchRL's ``MinariExperienceReplay``.
 
-    torchrl 0.15 returns all-zero storage; :func:`~torchrl_pql._compat.repair_minari_storage`
-    compares it with Minari's own episodes and, where they disagree, writes Minari's values
-    into it, checked equal to what Minari reads. Dict observations are stored by
-    TorchRL as nested keys and flattened here (:func:`observation_order`).
+    torchrl 0.15 returns all-zero storage, which :func:`~torchrl_pql._compat.repair_minari_storage` rewrites from Minari's
+    own episodes. Dict observations are stored by TorchRL as nested keys and flattened here (:func:`observation_order`).
     """
+    require("minari", "minari: datasets")
     import minari
 
     where = f"minari:{dataset_id}"

@@ -1,5 +1,5 @@
-"""OGBench's official state-based datasets, read and relabelled by OGBench itself, and the
-``ogbench`` prefix of torchrl's dataset registry (:class:`OGBenchExperienceReplay`)."""
+"""OGBench's official state-based datasets, read and relabelled by OGBench itself, and the ``ogbench`` prefix of
+torchrl's dataset registry (:class:`OGBenchExperienceReplay`)."""
 from __future__ import annotations
 
 import dataclasses
@@ -14,14 +14,23 @@ from torchrl.data import TensorStorage
 from torchrl.data.datasets import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers import RandomSampler
 
-from torchrl_pql.data.common import DatasetError, OfflineDataset, one_line, default_data_dir, to_unit_actions, transitions, validate_transitions
+from torchrl_pql.data.common import (
+    DatasetError,
+    OfflineDataset,
+    default_data_dir,
+    one_line,
+    to_unit_actions,
+    transitions,
+    validate_transitions,
+)
+from torchrl_pql.extras import require
+from torchrl_pql.options import GENERATED_ENVS
 
 OGBENCH_KEYS = ("observations", "actions", "terminals", "qpos", "qvel")
 # The play datasets ``torchrl-pql generate`` makes by OGBench's own procedure (torchrl_pql.data.generate).
-REGENERATED = ("cube-single", "cube-double", "scene", "puzzle-3x3", "puzzle-4x4")
-# OGBench's official state-based datasets (its README's list): environment -> dataset types.
-# Powderworld (discrete actions) and the visual-* datasets (pixels) are not for a flow policy
-# on state vectors, so they are not listed.
+REGENERATED = GENERATED_ENVS
+# OGBench's official state-based datasets (its README's list): environment -> dataset types. Powderworld (discrete
+# actions) and the visual-* datasets (pixels) are not for a flow policy on state vectors, so they are not listed.
 _MAZES = ("medium", "large", "giant", "teleport")
 OGBENCH_DATASETS: dict[str, tuple[str, ...]] = {
     **{f"pointmaze-{m}": ("navigate", "stitch") for m in _MAZES},
@@ -32,8 +41,8 @@ OGBENCH_DATASETS: dict[str, tuple[str, ...]] = {
     "scene": ("play", "noisy"),
     **{f"puzzle-{n}": ("play", "noisy") for n in ("3x3", "4x4", "4x5", "4x6")},
 }
-# The task OGBench evaluates when a single-task name has no ``-taskN`` (its environments'
-# ``reward_task_id=0``; tests/test_datasets.py checks this table against OGBench).
+# The task OGBench evaluates when a single-task name has no ``-taskN`` (its environments' ``reward_task_id=0``;
+# tests/test_datasets.py checks this table against OGBench).
 DEFAULT_TASKS = {
     **{env: 1 for env in OGBENCH_DATASETS if "maze" in env},
     **{env: 4 for env in OGBENCH_DATASETS if env.startswith("antsoccer")},
@@ -68,18 +77,17 @@ class OGBenchName:
 
 
 def parse_ogbench_name(name: str, task: int | None = None) -> OGBenchName:
-    """Parses an official OGBench dataset or single-task name; a dataset name (no
-    ``singletask``) means its default task, as a single-task name without ``-taskN`` does."""
+    """Parses an official OGBench dataset or single-task name; a dataset name (no ``singletask``) means its default
+    task, as a single-task name without ``-taskN`` does."""
     match = re.fullmatch(r"(?P<env>[a-z0-9x-]+?)-(?P<type>[a-z]+)(?P<single>-singletask(?:-task(?P<task>\d+))?)?-v0", name)
     if match is None or match["env"] not in OGBENCH_DATASETS:
         import difflib
 
-        env = match["env"] if match else name.split("-singletask")[0].rsplit("-v0", 1)[0]
-        close = difflib.get_close_matches(env, list(OGBENCH_DATASETS), n=1, cutoff=0.6)
-        raise DatasetError(
-            f"ogbench: {name!r} is not an official OGBench state-based dataset or single-task name such as "
-            f"{OGBENCH_EXAMPLE!r}{f' (did you mean {close[0]}?)' if close else ''} (environments: {', '.join(OGBENCH_DATASETS)})"
-        )
+        names = [f"{env}-{kind}{single}-v0" for env, kinds in OGBENCH_DATASETS.items() for kind in kinds
+                 for single in ("", "-singletask", *(f"-singletask-task{t}" for t in range(1, 6)))]
+        close = difflib.get_close_matches(name, names, n=1, cutoff=0.8)
+        hint = f"did you mean ogbench:{close[0]}?" if close else f"such as ogbench:{OGBENCH_EXAMPLE}"
+        raise DatasetError(f"ogbench: {name!r} is not an official OGBench state-based dataset or single-task name ({hint})")
     env, types = match["env"], OGBENCH_DATASETS[match["env"]]
     if match["type"] not in types:
         raise DatasetError(f"ogbench: {name!r}: OGBench has no {match['type']!r} dataset of {env} (it has {', '.join(types)})")
@@ -95,10 +103,10 @@ def validation_path(path: pathlib.Path) -> pathlib.Path:
 
 def download_ogbench(name: OGBenchName, root: pathlib.Path) -> pathlib.Path:
     """``<root>/<dataset>.npz`` and its ``-val.npz``, fetched by OGBench's own downloader
-    (``ogbench.download_datasets``, what ``make_env_and_datasets`` calls) when either is
-    missing; a present training file is used even if its ``-val.npz`` cannot be fetched.
-    A failed download is one line naming the file, where it would be saved and, for the
-    manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
+    (``ogbench.download_datasets``, what ``make_env_and_datasets`` calls) when either is missing; a present training
+    file is used even if its ``-val.npz`` cannot be fetched. A failed download is one line naming the file, where it
+    would be saved and, for the manipulation play datasets, the ``torchrl-pql generate`` command that makes it."""
+    require("ogbench", "OGBench data")
     import ogbench
     from ogbench.utils import DATASET_URL
 
@@ -130,7 +138,13 @@ def check_ogbench_file(path: pathlib.Path) -> None:
             missing = [key for key in ("observations", "actions", "terminals", "qpos") if key not in file.files]
             if missing:
                 raise DatasetError(f"{path}: missing key(s) {missing}; it has {sorted(file.files)}")
-            arrays = {key: file[key] for key in file.files if key in OGBENCH_KEYS + ("button_states",)}
+            arrays = {}
+            for key in [key for key in file.files if key in OGBENCH_KEYS + ("button_states",)]:
+                try:
+                    arrays[key] = file[key]
+                except ValueError as err:  # numpy refuses to unpickle an object array
+                    bad = DatasetError(f"{path}: key {key!r} holds Python objects (dtype object), which are not loaded")
+                    raise bad if "allow_pickle" in str(err) else err from None
     except DatasetError:
         raise
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
@@ -142,8 +156,8 @@ def check_ogbench_file(path: pathlib.Path) -> None:
 
 def _ogbench_split(path: pathlib.Path, name: OGBenchName, env, low, high) -> tuple[TensorDict, int]:
     """One OGBench file as transitions, relabelled for the task by OGBench itself: this is
-    ``ogbench.make_env_and_datasets(..., dataset_path=...)`` for one file, so that a
-    missing ``-val.npz`` does not stop training."""
+    ``ogbench.make_env_and_datasets(..., dataset_path=...)`` for one file, so training goes on without its ``-val.npz``."""
+    require("ogbench", "OGBench data")
     import ogbench
     from ogbench.relabel_utils import relabel_dataset
 
@@ -158,19 +172,16 @@ def _ogbench_split(path: pathlib.Path, name: OGBenchName, env, low, high) -> tup
 
 
 def load_ogbench(name: str, path: pathlib.Path, *, task: int | None = None) -> OfflineDataset:
-    """Loads an OGBench file (and its ``-val.npz`` where it exists) with OGBench's reward
-    relabelling for the single task.
+    """Loads an OGBench file (and its ``-val.npz`` where it exists), with OGBench's reward relabelling for the task.
 
-    Reward and success timing are OGBench 1.2's: the relabelled reward of a transition is
-    ``successes(s) - number of subtasks`` (locomotion: ``success(s) - 1``) of the state
-    *before* the action, ``mask = 0`` where ``s`` succeeds, and the single-task
-    environments (``success_timing="pre"``) reward and terminate the same way. OGBench
-    1.1.0, which the reference FQL pinned, had the datasets labelled identically but its
-    environments judged the state *after* the action, so there a successful evaluation
-    episode ends one step earlier with a return higher by one; success rates agree,
-    except for a goal first reached by the very last action of an episode, which 1.1.0
-    counts and 1.2 does not.
+    Reward and success timing are OGBench 1.2's: a transition's relabelled reward is ``successes(s) - number of subtasks``
+    (locomotion: ``success(s) - 1``) of the state *before* the action, ``mask = 0`` where ``s`` succeeds, and the
+    single-task environments (``success_timing="pre"``) reward and terminate the same way. The reference FQL pins OGBench
+    1.1.0, whose datasets are labelled the same but whose environments judge the state *after* the action: a successful
+    evaluation episode ends one step earlier, with a return higher by one, and a goal first reached by an episode's very
+    last action counts there and not here; success rates otherwise agree.
     """
+    require("ogbench", "OGBench data")
     import ogbench
 
     parsed = parse_ogbench_name(name, task)
@@ -205,24 +216,21 @@ class OGBenchExperienceReplay(BaseDatasetExperienceReplay):
         >>> buffer.sample()["action"].shape  # doctest: +SKIP
         torch.Size([256, 5])
 
-    Transitions have the layout of ``torchrl_pql.data``'s docstring (rewards relabelled by
-    OGBench for the task, actions in [-1, 1]); ``offline`` is the
-    :class:`OfflineDataset` with the evaluation environment.
+    Transitions have the layout of ``torchrl_pql.data``'s docstring (rewards relabelled by OGBench for the task, actions
+    in [-1, 1]); ``offline`` is the :class:`OfflineDataset` with the evaluation environment.
 
     Args:
-        dataset_id (str): an official OGBench dataset or single-task name (``-taskN``
-            optional; a dataset name means its default task).
+        dataset_id (str): an official OGBench dataset or single-task name (``-taskN`` optional; a dataset name means its
+            default task).
         batch_size (int, optional): default sampling batch size.
 
     Keyword Args:
-        root (path, optional): directory holding ``<dataset>.npz`` (default
-            ``<data dir>/ogbench``); ignored with ``dataset_path``.
-        download (bool, optional): fetch a missing file with OGBench's downloader
-            (default ``True``).
+        root (path, optional): directory holding ``<dataset>.npz`` (default ``<data dir>/ogbench``); ignored with
+            ``dataset_path``.
+        download (bool, optional): fetch a missing file with OGBench's downloader (default ``True``).
         dataset_path (path, optional): an OGBench-format ``.npz`` file to read instead.
         task (int, optional): evaluation task 1-5, overriding the name's.
-        sampler, writer, transform, prefetch: as for any TorchRL replay buffer
-            (default: uniform sampling with replacement).
+        sampler, writer, transform, prefetch: as for any TorchRL replay buffer (default: uniform, with replacement).
     """
 
     def __init__(self, dataset_id: str, batch_size: int | None = None, *, root=None, dataset_path=None, task: int | None = None,
