@@ -67,43 +67,43 @@ APPLICATION = {"gymnasium", "ogbench", "minari", "h5py", "hydra", "omegaconf", "
                "wandb", "imageio", "gymnasium_robotics", "scipy"}
 
 
-def loaded(code: str) -> set[str]:
-    """The modules a fresh interpreter has after ``code``."""
+PROBE = """
+import json, sys
+def registered():
+    from torchrl.data.datasets import load_dataset
+    try:
+        load_dataset("ogbench:cube-single-play-v0", data_dir="/nonexistent")
+    except ValueError as err:
+        return "Unknown dataset source" not in str(err)
+    except Exception:
+        return True
+"""
+
+
+def run(code: str) -> dict:
+    """What a fresh interpreter prints, as JSON, after ``PROBE`` and ``code``."""
     import json
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", f"{code}; import sys, json; print(json.dumps(sorted(sys.modules)))"],
-                         capture_output=True, text=True, check=True).stdout
-    return set(json.loads(out.splitlines()[-1]))
+    out = subprocess.run([sys.executable, "-c", PROBE + code], capture_output=True, text=True, check=True).stdout
+    return json.loads(out.splitlines()[-1])
 
 
-def test_the_core_imports_nothing_beyond_torchrl():
-    """``import torchrl_pql`` and its core names load what torchrl (with its objectives, modules and data)
-    loads itself, and of torchrl_pql only the core's modules."""
-    torchrl = loaded(TORCHRL)
-    core = loaded(f"{TORCHRL}; import torchrl_pql; {CORE}")
-    tops = {m.split(".")[0] for m in core - torchrl}
-    assert tops == {"torchrl_pql"}, tops
+def test_the_core_imports_nothing_beyond_torchrl_and_changes_no_registry():
+    """``import torchrl_pql`` and its core names load what torchrl (with its objectives, modules and data) loads
+    itself, and of torchrl_pql only the core's modules; they add no prefix to torchrl's dataset registry, which
+    ``torchrl_pql.data`` does, where data is asked for."""
+    found = run(f"{TORCHRL}\ntorchrl = sorted(sys.modules)\nimport torchrl_pql\n{CORE}\ncore = sorted(sys.modules)\n"
+                "before = registered()\nimport torchrl_pql.data\n"
+                "print(json.dumps({'torchrl': torchrl, 'core': core, 'before': before, 'after': registered()}))")
+    core, torchrl = set(found["core"]), set(found["torchrl"])
+    assert {m.split(".")[0] for m in core - torchrl} == {"torchrl_pql"}
     assert not {m.split(".")[0] for m in core} & APPLICATION
     ours = {m.removeprefix("torchrl_pql.") for m in core if m.startswith("torchrl_pql.")}
     assert ours == {"options", "jacobian", "time_sampler", "networks", "loss", "update"}
-    assert "torch" not in loaded("import torchrl_pql")  # the CLI's --help starts from here
-
-
-def test_importing_the_core_changes_no_registry_of_torchrl():
-    """The ``ogbench:`` prefix is added by ``torchrl_pql.data``, where data is asked for, not by the core."""
-    import subprocess
-    import sys
-
-    probe = ("from torchrl.data.datasets import load_dataset\n"
-             "try:\n    load_dataset('ogbench:cube-single-play-v0', data_dir='/nonexistent')\n"
-             "except ValueError as e:\n    print('unknown' if 'Unknown dataset source' in str(e) else 'known')\n"
-             "except Exception:\n    print('known')\n")
-    def answer(imports):
-        return subprocess.run([sys.executable, "-c", f"{imports}\n{probe}"], capture_output=True, text=True, check=True).stdout.split()[-1]
-    assert answer(f"import torchrl_pql; {CORE}") == "unknown"
-    assert answer("import torchrl_pql.data") == "known"
+    assert (found["before"], found["after"]) == (False, True)
+    assert "torch" not in run("import torchrl_pql\nprint(json.dumps(sorted(sys.modules)))")  # where the CLI's --help starts
 
 
 def test_setup_cfg_extras_are_the_extras_module():
