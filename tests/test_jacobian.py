@@ -345,3 +345,24 @@ def test_a_time_dependent_penalty_without_the_time_is_named():
 def test_invalid_target_and_time_power(kwargs, match):
     with pytest.raises(ValueError, match=match):
         JacobianRegularizer(**kwargs)
+
+
+def test_the_fast_jvp_declines_hooks_and_reshaping_mlps_by_torch_s_and_torchrl_s_own_state():
+    """has_hooks and supports_mlp_jvp read private state (torch's hook dicts, torchrl MLP's ``_reshape_out``):
+    this fails if either library renames it."""
+    from torch.nn.modules.module import register_module_forward_pre_hook
+    from torchrl.modules import MLP
+
+    from torchrl_pql.jacobian import has_hooks, supports_mlp_jvp
+
+    net = MLP(in_features=4, out_features=2, num_cells=[8], activation_class=nn.GELU)
+    assert supports_mlp_jvp(net) and not has_hooks(net)
+    handle = net[0].register_forward_hook(lambda module, args, out: out)
+    assert has_hooks(net[0]) and not supports_mlp_jvp(net)
+    handle.remove()
+    handle = register_module_forward_pre_hook(lambda module, args: None)
+    try:
+        assert has_hooks(net) and not supports_mlp_jvp(net)
+    finally:
+        handle.remove()
+    assert not supports_mlp_jvp(MLP(in_features=4, out_features=(2, 3), num_cells=[8], activation_class=nn.GELU))

@@ -285,7 +285,8 @@ def _split_overrides(parser, args, extra: list[str]) -> list[str]:
 def quiet_third_party() -> None:
     """The command's output is its own: no third-party notice a user cannot act on (GLFW's missing DISPLAY, nothing
     here draws to a window; gymnasium's float64-bounds casts of OGBench's spaces; torchrl's nested TransformedEnv
-    unwrapping by its collector, its SACTrainer "experimental" notice for the pinned 0.15 API, and its INFO lines)."""
+    unwrapping by its collector, its SACTrainer "experimental" notice for the pinned 0.15 API, and its INFO lines;
+    tensordict's note that ``lock_()`` in a compiled graph skips a check, at each compiled update's first call)."""
     import logging
     import warnings
 
@@ -293,6 +294,7 @@ def quiet_third_party() -> None:
     warnings.filterwarnings("ignore", message=".*Box (low|high)'s precision lowered by casting to float32")
     warnings.filterwarnings("ignore", message="Nested TransformedEnvs are automatically unwrapped")
     warnings.filterwarnings("ignore", message="SACTrainer is an experimental", category=UserWarning)
+    warnings.filterwarnings("ignore", message=r"Using lock_\(\) inside a compiled graph", category=UserWarning)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
 
 
