@@ -39,13 +39,9 @@ def child(dataset: str, data_dir: str | None) -> dict:
 
     import ogbench
 
-    import torchrl_pql  # noqa: F401  (the registry, torch and torchrl: the baseline)
+    from torchrl_pql.data import load_dataset  # torch, torchrl and the registry: the baseline
     from torchrl_pql.online import make_replay_buffer
 
-    try:
-        from torchrl_pql.data import load_dataset
-    except ImportError:  # before torchrl_pql.data held the loaders
-        from torchrl_pql.data.datasets import load_dataset
     ogbench.make_env_and_datasets(dataset.split(":", 1)[1], env_only=True).close()
     gc.collect()
     before = rss_mib()

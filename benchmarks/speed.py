@@ -36,7 +36,7 @@ from torch.utils.flop_counter import flop_registry
 from torchrl.objectives import FQLLoss, SoftUpdate
 
 from torchrl_pql import BetaTimeSampler, JacobianRegularizer, PQLLoss, make_pql_networks
-from torchrl_pql.config import COMPILE_MODES
+from torchrl_pql.options import COMPILE_MODES
 from torchrl_pql.process import denormal_flush_coverage, flush_denormals
 from torchrl_pql.update import make_update
 

@@ -129,3 +129,19 @@ def test_setup_cfg_extras_are_the_extras_module():
     union = set().union(*(set(v.values()) for v in EXTRAS.values()))
     assert extras[EVERYTHING] == union
     assert names(union) <= names(extras["test"])
+
+
+def test_benchmark_scripts_import_what_the_package_has():
+    """Every ``from torchrl_pql... import name`` in benchmarks/ resolves (a module moved by a refactor breaks a
+    benchmark only when it runs, which CI does not do)."""
+    import importlib
+
+    missing = []
+    for path in sorted((ROOT.parent / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("torchrl_pql"):
+                module = importlib.import_module(node.module)
+                for alias in node.names:
+                    if not hasattr(module, alias.name) and importlib.util.find_spec(f"{node.module}.{alias.name}") is None:
+                        missing.append(f"{path.name}:{node.lineno} {node.module}.{alias.name}")
+    assert not missing
