@@ -61,6 +61,25 @@ def profile_overrides(profile: dict) -> list[str]:
     return [f"{k}={json.dumps(v).replace(' ', '')}" for k, v in values.items()]
 
 
+def diagnose_finished(sweep: Sweep, runs: list, folder: pathlib.Path, data_dir=None) -> list[dict]:
+    """``torchrl-pql diagnose`` of each finished run whose checkpoints are on this machine, once, into
+    ``folder/<task>/<run>.json``; returns every stored diagnosis of ``runs``. Checkpoints are never committed and a
+    fresh machine has none, so a run's flow is measured on the machine that trained it, when it finishes."""
+    from torchrl_pql import diagnostics
+
+    stored = []
+    for run in runs:
+        target = folder / sweep.result_file(run).relative_to(sweep.results_dir)
+        here = any((sweep.run_dir(run) / "checkpoints").glob("checkpoint-*"))
+        if not target.exists() and here and sweep.result(run) is not None:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(json.dumps(diagnostics.diagnose_run(sweep.run_dir(run), data_dir=data_dir), indent=2))
+            print(f"diagnosed {run.group}/{run.name}: {target}", flush=True)
+        if target.exists():
+            stored.append({**json.loads(target.read_text()), "run": f"{run.group.removeprefix('ogbench-')}/{run.name}"})
+    return stored
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--profile", choices=sorted(PROFILES), default="study")
@@ -79,6 +98,9 @@ def main():
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--out", default=str(pathlib.Path(__file__).parent / "results"))
+    parser.add_argument("--diagnose", action="store_true",
+                        help="also diagnose each finished run whose checkpoints are here (per-run/<profile>-diagnostics/) "
+                             "and write diagnostics-<profile>.md over every stored one")
     parser.add_argument("--collect", action="store_true",
                         help="only tabulate: every finished run of the profile and the --variants (the ablation: ablation.py)")
     args = parser.parse_args()
@@ -115,6 +137,14 @@ def main():
             raise SystemExit(f"scores.py: no finished runs of {' '.join(args.variants)} under {sweep.results_dir}")
     else:
         table = study.collect(sweep, runs)
+    if args.diagnose:
+        from torchrl_pql import diagnostics
+
+        stored = diagnose_finished(sweep, runs, out / "per-run" / f"{args.profile}-diagnostics", data_dir=args.data_dir)
+        if stored:
+            path = out / f"diagnostics-{args.profile}.md"
+            path.write_text(diagnostics.to_markdown(stored) + diagnostics.LEGEND)
+            print(f"{path} ({len(stored)} runs)")
     result = study.aggregate(table)
     labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]
