@@ -131,16 +131,21 @@ def make_fql(hidden, obs, act, alpha=300.0, discount=0.99, tau=0.005, lr=3e-4, f
     def update(state, batch):
         rng, k_critic, k_actor = jax.random.split(state["rng"], 3)
         grads, info = jax.grad(loss_fn, has_aux=True)(state["params"], state["target_critic"], batch, k_critic, k_actor)
-        b1, b2, eps, count = 0.9, 0.999, 1e-8, state["count"] + 1
-        tm = jax.tree_util.tree_map
-        m = tm(lambda m, g: b1 * m + (1 - b1) * g, state["m"], grads)
-        v = tm(lambda v, g: b2 * v + (1 - b2) * g * g, state["v"], grads)
-        c1, c2 = 1 - b1 ** count.astype(jnp.float32), 1 - b2 ** count.astype(jnp.float32)
-        params = tm(lambda p, m, v: p - lr * (m / c1) / (jnp.sqrt(v / c2) + eps), state["params"], m, v)
-        target = tm(lambda p, tp: tau * p + (1 - tau) * tp, params["critic"], state["target_critic"])
+        params, m, v, count = adam(state["params"], state["m"], state["v"], state["count"], grads, lr)
+        target = jax.tree_util.tree_map(lambda p, tp: tau * p + (1 - tau) * tp, params["critic"], state["target_critic"])
         return {"params": params, "target_critic": target, "m": m, "v": v, "count": count, "rng": rng}, info
 
     return init, update
+
+
+def adam(params, m, v, count, grads, lr=3e-4, b1=0.9, b2=0.999, eps=1e-8):
+    """One Adam step over pytrees (optax's update rule, bias-corrected): ``(params, m, v, count)`` after it."""
+    jax, jnp = _jax()
+    tm, count = jax.tree_util.tree_map, count + 1
+    m = tm(lambda m, g: b1 * m + (1 - b1) * g, m, grads)
+    v = tm(lambda v, g: b2 * v + (1 - b2) * g * g, v, grads)
+    c1, c2 = 1 - b1 ** count.astype(jnp.float32), 1 - b2 ** count.astype(jnp.float32)
+    return tm(lambda p, m, v: p - lr * (m / c1) / (jnp.sqrt(v / c2) + eps), params, m, v), m, v, count
 
 
 def make_batch(batch, obs, act, seed=0):

@@ -113,10 +113,11 @@ class JaxStep:
 
 
 def jax_mlp(hidden, batch):
-    """The MLP floor in JAX: the same network (PyTorch's default init is not needed: speed only), Adam written out as
-    jax_fql.py writes it (optax's update rule), jitted with the state donated."""
+    """The MLP floor in JAX: the same network (PyTorch's default init is not needed: speed only), jax_fql.py's Adam
+    (optax's update rule), jitted with the state donated."""
     import jax
     import jax.numpy as jnp
+    from jax_fql import adam
 
     widths = [OBS + ACT, *hidden, ACT]
     keys = jax.random.split(jax.random.PRNGKey(0), len(widths))
@@ -131,12 +132,8 @@ def jax_mlp(hidden, batch):
 
     def update(state, data):
         loss, grads = jax.value_and_grad(loss_fn)(state["params"], *data)
-        count, tm = state["count"] + 1, jax.tree_util.tree_map
-        m = tm(lambda m, g: 0.9 * m + 0.1 * g, state["m"], grads)
-        v = tm(lambda v, g: 0.999 * v + 0.001 * g * g, state["v"], grads)
-        c1, c2 = 1 - 0.9 ** count.astype(jnp.float32), 1 - 0.999 ** count.astype(jnp.float32)
-        new = tm(lambda p, m, v: p - 3e-4 * (m / c1) / (jnp.sqrt(v / c2) + 1e-8), state["params"], m, v)
-        return {"params": new, "m": m, "v": v, "count": count}, loss
+        params, m, v, count = adam(state["params"], state["m"], state["v"], state["count"], grads)
+        return {"params": params, "m": m, "v": v, "count": count}, loss
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
     state = {"params": params, "m": zeros, "v": jax.tree_util.tree_map(jnp.zeros_like, params), "count": jnp.zeros((), jnp.int32)}

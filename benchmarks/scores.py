@@ -61,10 +61,11 @@ def profile_overrides(profile: dict) -> list[str]:
     return [f"{k}={json.dumps(v).replace(' ', '')}" for k, v in values.items()]
 
 
-def diagnose_finished(sweep: Sweep, runs: list, folder: pathlib.Path, data_dir=None) -> list[dict]:
+def diagnose_finished(sweep: Sweep, runs: list, folder: pathlib.Path, table: pathlib.Path, data_dir=None) -> None:
     """``torchrl-pql diagnose`` of each finished run whose checkpoints are on this machine, once, into
-    ``folder/<task>/<run>.json``; returns every stored diagnosis of ``runs``. Checkpoints are never committed and a
-    fresh machine has none, so a run's flow is measured on the machine that trained it, when it finishes."""
+    ``folder/<task>/<run>.json``, then every stored diagnosis of ``runs`` into ``table``. Checkpoints are never
+    committed and a fresh machine has none, so a run's flow is measured on the machine that trained it, when it
+    finishes."""
     from torchrl_pql import diagnostics
 
     stored = []
@@ -77,7 +78,9 @@ def diagnose_finished(sweep: Sweep, runs: list, folder: pathlib.Path, data_dir=N
             print(f"diagnosed {run.group}/{run.name}: {target}", flush=True)
         if target.exists():
             stored.append({**json.loads(target.read_text()), "run": f"{run.group.removeprefix('ogbench-')}/{run.name}"})
-    return stored
+    if stored:
+        table.write_text(diagnostics.to_markdown(stored) + diagnostics.LEGEND)
+        print(f"{table} ({len(stored)} runs)")
 
 
 def main():
@@ -138,13 +141,8 @@ def main():
     else:
         table = study.collect(sweep, runs)
     if args.diagnose:
-        from torchrl_pql import diagnostics
-
-        stored = diagnose_finished(sweep, runs, out / "per-run" / f"{args.profile}-diagnostics", data_dir=args.data_dir)
-        if stored:
-            path = out / f"diagnostics-{args.profile}.md"
-            path.write_text(diagnostics.to_markdown(stored) + diagnostics.LEGEND)
-            print(f"{path} ({len(stored)} runs)")
+        diagnose_finished(sweep, runs, out / "per-run" / f"{args.profile}-diagnostics", out / f"diagnostics-{args.profile}.md",
+                          data_dir=args.data_dir)
     result = study.aggregate(table)
     labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]

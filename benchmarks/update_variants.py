@@ -31,12 +31,10 @@ VARIANTS = ("base", "split", "split-tensors", "cpp-wrapper", "ln-fallback")
 
 def build(variant, size):
     import torch
-    from speed import make_batch
+    from speed import Contender, make_batch
     from tensordict import TensorDict
-    from torchrl.objectives import SoftUpdate
 
-    from torchrl_pql import BetaTimeSampler, PQLLoss, make_pql_networks
-    from torchrl_pql.update import Update, make_update
+    from torchrl_pql.update import Update
 
     class Split(Update):
         """``make_update``'s steps in three frames; the same kernels, in the same order."""
@@ -85,14 +83,13 @@ def build(variant, size):
             for overload in (op, op.default):
                 decomposition.decompositions.pop(overload, None)
             lowering.make_fallback(op, warn=False)
-    torch.manual_seed(0)
     batch = make_batch(size, 28, 5, "cpu")
-    loss = PQLLoss(*make_pql_networks(28, 5, hidden_sizes=(size, size)), alpha=300.0, time_sampler=BetaTimeSampler(3.0))
-    loss.make_value_estimator(gamma=0.99)
-    optim, target = torch.optim.Adam(loss.parameters(), 3e-4, fused=True), SoftUpdate(loss, tau=0.005)
+    # speed.py's PQL default (its loss, fused Adam, SoftUpdate), make_update compiled whole unless replaced below
+    contender = Contender("pql", {}, (size, size), 28, 5, "cpu", variant in ("base", "ln-fallback"))
     if variant.startswith("split"):
-        return Split(loss, optim, target, batch, tensors=variant == "split-tensors"), batch
-    update = make_update(loss, optim, target, compile=variant != "cpp-wrapper")
+        split = Split(contender.loss, contender.optim, contender.updater, batch, tensors=variant == "split-tensors")
+        return split, batch
+    update = contender.update
     if variant == "cpp-wrapper":
         update._function = torch.compile(update._update, options={"cpp_wrapper": True})
     return update, batch

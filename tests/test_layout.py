@@ -135,6 +135,7 @@ def test_benchmark_scripts_import_what_the_package_has():
     """Every ``from torchrl_pql... import name`` in benchmarks/ resolves (a module moved by a refactor breaks a
     benchmark only when it runs, which CI does not do)."""
     import importlib
+    import importlib.util
 
     missing = []
     for path in sorted((ROOT.parent / "benchmarks").glob("*.py")):
