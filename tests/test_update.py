@@ -123,6 +123,19 @@ def test_precompile_leaves_no_trace():
     assert all(torch.equal(v, snapshot(fresh_loss)[k]) for k, v in snapshot(loss).items())
 
 
+def test_precompile_calls_the_update_on_the_keys_a_sampled_batch_has():
+    # the loss adds "td_error" to the batch it is given; a compiled update guards on the batch's keys, so a warm-up
+    # call on the grown batch would compile a graph that training never uses
+    batch = make_batch()
+    keys = sorted(batch.keys(True, True), key=str)
+    loss, optimizer, target = build()
+    update = make_update(loss, optimizer, target, compile=False)
+    seen, real = [], update._function
+    update._function = lambda b: (seen.append(sorted(b.keys(True, True), key=str)), real(b))[1]
+    assert update.precompile(batch, calls=2) is None
+    assert seen == [keys, keys] and sorted(batch.keys(True, True), key=str) == keys
+
+
 def test_cudagraphs_need_cuda_and_a_capturable_optimizer_and_scopes_are_named():
     loss, optimizer, target = build()
     with pytest.raises(ValueError, match="cudagraphs=True needs the loss on a CUDA device"):

@@ -124,7 +124,10 @@ class Update:
         with torch.random.fork_rng(devices=devices):
             try:
                 for _ in range(calls):
-                    self(batch)
+                    # a copy each call: the loss writes "td_error" into its input (FQLLoss, for priorities), and a
+                    # second call on a batch with one key more compiled a graph that no sampled batch uses (1/3 of the
+                    # compile time: dynamo guards on the batch's keys)
+                    self(batch.clone())
             except torch._dynamo.exc.BackendCompilerFailed as err:
                 cause = getattr(err, "inner_exception", None) or err
                 reason = f"{type(cause).__name__}: {(str(cause).splitlines() or [''])[0][:200]}"
