@@ -14,6 +14,13 @@ the median of 7 rounds. PQL's default loss at obs/act 28/5 (cube-single):
 
     python benchmarks/update_variants.py --size 64 --variants base split split-tensors cpp-wrapper
     python benchmarks/update_variants.py --size 256 --variants base ln-fallback
+    python benchmarks/update_variants.py --size 64 --variants base split --in-process
+
+``--in-process`` builds the variants in one process instead (pinned to one core) and alternates their rounds there, so
+the process-to-process spread drops out; only for variants whose compiled frames are different code objects (not both
+splits, which share theirs, and not ``ln-fallback``, which changes inductor for every variant). ``cpp-wrapper`` compiles
+its own copy of ``_update``'s code; the frames inside ``optimizer.step`` are shared code, so there the variant compiled
+last is checked first.
 """
 from __future__ import annotations
 
@@ -90,8 +97,12 @@ def build(variant, size):
         split = Split(contender.loss, contender.optim, contender.updater, batch, tensors=variant == "split-tensors")
         return split, batch
     update = contender.update
-    if variant == "cpp-wrapper":
-        update._function = torch.compile(update._update, options={"cpp_wrapper": True})
+    if variant == "cpp-wrapper":  # its own copy of _update's code: dynamo keeps its compiled frames apart from base's
+        import types
+
+        code = Update._update.__code__.replace()
+        function = types.MethodType(types.FunctionType(code, Update._update.__globals__, "_update_cpp_wrapper"), update)
+        update._function = torch.compile(function, options={"cpp_wrapper": True})
     return update, batch
 
 
@@ -115,14 +126,50 @@ def child(variant, size, steps):
     return statistics.median(rounds)
 
 
+def in_process(variants, size, steps, rounds=15):
+    """{variant: [ms a step per round]}, the variants' rounds alternating in this process."""
+    import torch
+
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(HERE))
+    from torchrl_pql.process import flush_denormals
+
+    flush_denormals()
+    built = {variant: build(variant, size) for variant in variants}
+    for update, batch in built.values():
+        for _ in range(3):
+            update(batch)
+    times = {variant: [] for variant in variants}
+    for _ in range(rounds):
+        for variant, (update, batch) in built.items():
+            start = time.perf_counter()
+            for _ in range(steps):
+                update(batch)
+            times[variant].append((time.perf_counter() - start) / steps * 1000)
+    return times
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", type=int, default=64, help="hidden width and batch")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=["base", "split", "cpp-wrapper"])
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--in-process", action="store_true", help="the variants in one process, rounds alternating")
+    parser.add_argument("--pinned", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     steps = 40 if args.size <= 64 else 6
+    if args.in_process:
+        if len({"split", "split-tensors"} & set(args.variants)) > 1 or "ln-fallback" in args.variants:
+            parser.error("--in-process takes one of split/split-tensors and not ln-fallback (see the docstring)")
+        if "--pinned" not in sys.argv:
+            sys.exit(subprocess.run(["taskset", "-c", "0", sys.executable, *sys.argv, "--pinned"]).returncode)
+        times = in_process(args.variants, args.size, steps)
+        base = statistics.median(times["base"]) if "base" in times else None
+        for variant, values in times.items():
+            print(f"{variant:<14} [{args.size}, {args.size}] batch {args.size}, one process: median {statistics.median(values):.2f} ms "
+                  f"(rounds {min(values):.2f}-{max(values):.2f})" + (f", {base / statistics.median(values):.2f}x base" if base else ""))
+        return
     if args.child:
         print("MS", child(args.child, args.size, steps))
         return
