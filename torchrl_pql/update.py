@@ -125,7 +125,7 @@ class Update:
             try:
                 for _ in range(calls):
                     # a copy each call: the loss writes "td_error" into its input (FQLLoss, for priorities), and a
-                    # second call on a batch with one key more compiled a graph that no sampled batch uses (1/3 of the
+                    # second call on a batch with one key more compiled a graph that no sampled batch uses (a fifth of the
                     # compile time: dynamo guards on the batch's keys)
                     self(batch.clone())
             except torch._dynamo.exc.BackendCompilerFailed as err:
