@@ -106,7 +106,8 @@ def build(variant, size):
     return update, batch
 
 
-def child(variant, size, steps):
+def prepare():
+    """This process as the timings need it: one torch thread, denormals flushed, speed.py importable."""
     import torch
 
     torch.set_num_threads(1)
@@ -114,27 +115,27 @@ def child(variant, size, steps):
     from torchrl_pql.process import flush_denormals
 
     flush_denormals()
+
+
+def round_ms(update, batch, steps):
+    """ms a step over ``steps`` calls."""
+    start = time.perf_counter()
+    for _ in range(steps):
+        update(batch)
+    return (time.perf_counter() - start) / steps * 1000
+
+
+def child(variant, size, steps):
+    prepare()
     update, batch = build(variant, size)
     for _ in range(3):
         update(batch)
-    rounds = []
-    for _ in range(7):
-        start = time.perf_counter()
-        for _ in range(steps):
-            update(batch)
-        rounds.append((time.perf_counter() - start) / steps * 1000)
-    return statistics.median(rounds)
+    return statistics.median(round_ms(update, batch, steps) for _ in range(7))
 
 
 def in_process(variants, size, steps, rounds=15):
     """{variant: [ms a step per round]}, the variants' rounds alternating in this process."""
-    import torch
-
-    torch.set_num_threads(1)
-    sys.path.insert(0, str(HERE))
-    from torchrl_pql.process import flush_denormals
-
-    flush_denormals()
+    prepare()
     built = {variant: build(variant, size) for variant in variants}
     for update, batch in built.values():
         for _ in range(3):
@@ -142,10 +143,7 @@ def in_process(variants, size, steps, rounds=15):
     times = {variant: [] for variant in variants}
     for _ in range(rounds):
         for variant, (update, batch) in built.items():
-            start = time.perf_counter()
-            for _ in range(steps):
-                update(batch)
-            times[variant].append((time.perf_counter() - start) / steps * 1000)
+            times[variant].append(round_ms(update, batch, steps))
     return times
 
 
@@ -162,7 +160,7 @@ def main():
     if args.in_process:
         if len({"split", "split-tensors"} & set(args.variants)) > 1 or "ln-fallback" in args.variants:
             parser.error("--in-process takes one of split/split-tensors and not ln-fallback (see the docstring)")
-        if "--pinned" not in sys.argv:
+        if not args.pinned:
             sys.exit(subprocess.run(["taskset", "-c", "0", sys.executable, *sys.argv, "--pinned"]).returncode)
         times = in_process(args.variants, args.size, steps)
         base = statistics.median(times["base"]) if "base" in times else None
