@@ -69,6 +69,18 @@ def test_seeded_and_dtype():  # (a device is passed through as torch's samplers 
     assert not torch.equal(sampler.sample((5, 1), dtype=torch.float64)[0], a[0])  # the seed decides
 
 
+@pytest.mark.parametrize("alpha,dtype", [(3.0, torch.float32), (0.5, torch.float64)])
+def test_the_draws_are_torch_distributions_betas(alpha, dtype):
+    # the sampler calls Beta's sampling op directly (so that torch.func can trace it); the draws must stay Beta's
+    sampler = BetaTimeSampler(alpha, weighting="none")
+    torch.manual_seed(7)
+    time, _ = sampler.sample((64, 1), dtype=dtype)
+    torch.manual_seed(7)
+    concentration = torch.tensor(alpha, dtype=dtype)
+    eps = torch.finfo(dtype).eps
+    assert torch.equal(time, torch.distributions.Beta(concentration, concentration).sample((64, 1)).clamp(eps, 1 - eps))
+
+
 @pytest.mark.parametrize("alpha", [3.0, 1.0])  # the Beta draw and the uniform one
 def test_samples_and_weights_go_to_the_device_asked_for(alpha):
     # With torch's default device set to "meta", only a sampler that passes its device on to every

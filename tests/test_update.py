@@ -158,12 +158,24 @@ def _pseudo_noise(shape, *, dtype=None, device=None, uniform=False):
     return 0.01 + 0.98 * (values + 1) / 2 if uniform else 1.7 * values
 
 
-class _PseudoBeta:
-    def __init__(self, alpha, beta):
-        self.dtype = alpha.dtype
+def _pseudo_dirichlet(concentration):
+    """The stand-in for the time sampler's Beta draw (torch's Dirichlet op on ``[alpha, beta]``)."""
+    time = _pseudo_noise(tuple(concentration.shape[:-1]), dtype=concentration.dtype, device=concentration.device, uniform=True)
+    return torch.stack([time, 1 - time], -1)
 
-    def sample(self, shape):
-        return _pseudo_noise(tuple(shape), dtype=self.dtype, uniform=True)
+
+def _deterministic_draws(monkeypatch):
+    monkeypatch.setattr(torch, "randn_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device))
+    monkeypatch.setattr(torch, "rand_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device, uniform=True))
+    monkeypatch.setattr(torch, "randn", lambda shape, device=None, dtype=None: _pseudo_noise(tuple(shape), dtype=dtype, device=device))
+    monkeypatch.setattr(torch, "_sample_dirichlet", _pseudo_dirichlet)
+
+
+def _history(batches, steps, **kwargs):
+    """``steps`` updates of a fresh ``[16, 16]`` PQL on the batches in turn (a copy each: the loss writes into it)."""
+    loss, optimizer, target = build(hidden=(16, 16))
+    update = make_update(loss, optimizer, target, **kwargs)
+    return [update(batches[i % len(batches)].clone()) for i in range(steps)], (update, loss, optimizer)
 
 
 @pytest.mark.slow
@@ -172,18 +184,74 @@ def test_compiled_update_matches_eager_over_200_steps(monkeypatch):
     # the draws), so the draws are replaced by deterministic stand-ins, the same in both runs;
     # then the losses and the weights agree to float rounding after 200 steps.
     batches = [make_batch(seed=s) for s in range(4)]
-    monkeypatch.setattr(torch, "randn_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device))
-    monkeypatch.setattr(torch, "rand_like", lambda x: _pseudo_noise(x.shape, dtype=x.dtype, device=x.device, uniform=True))
-    monkeypatch.setattr(torch, "randn", lambda shape, device=None, dtype=None: _pseudo_noise(tuple(shape), dtype=dtype, device=device))
-    monkeypatch.setattr(torch.distributions, "Beta", _PseudoBeta)
+    _deterministic_draws(monkeypatch)
     results = []
     for compile in (False, True):
-        loss, optimizer, target = build(hidden=(16, 16))
-        update = make_update(loss, optimizer, target, compile=compile)
-        history = [update(batches[i % 4]) for i in range(200)]
+        history, (_, loss, _) = _history(batches, 200, compile=compile)
         results.append(({k: torch.stack([h[k] for h in history]) for k in loss.out_keys}, snapshot(loss)))
     (eager, eager_params), (compiled, compiled_params) = results
     for key in eager:
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-3, atol=1e-5, msg=key)
     for key in eager_params:
         torch.testing.assert_close(compiled_params[key], eager_params[key], rtol=1e-3, atol=1e-5, msg=key)
+
+
+@pytest.mark.slow
+def test_one_graph_scope_matches_eager_writes_td_error_and_skips_a_non_finite_step(monkeypatch):
+    # scope="graph": one compiled graph per batch signature (torch.func gradient), the optimizer eager after it.
+    # Deterministic draws as above; one compile serves every check (the bad batch has the same signature).
+    batches = [make_batch(seed=s) for s in range(4)]
+    _deterministic_draws(monkeypatch)
+    runs = []
+    for compile in (False, True):
+        history, (update, loss, optimizer) = _history(batches, 40, compile=compile, scope="graph")
+        written = batches[0].clone()
+        history.append(update(written))
+        runs.append((history, snapshot(loss), written, update, loss, optimizer))
+    (eager, eager_params, eager_batch, *_), (compiled, compiled_params, batch, update, loss, optimizer) = runs
+    assert sorted(compiled[0].keys()) == sorted(eager[0].keys())
+    for key in eager[0].keys():
+        torch.testing.assert_close(torch.stack([h[key] for h in compiled]), torch.stack([h[key] for h in eager]),
+                                   rtol=1e-3, atol=1e-5, msg=key)
+    for key in eager_params:
+        torch.testing.assert_close(compiled_params[key], eager_params[key], rtol=1e-3, atol=1e-5, msg=key)
+    assert set(batch.keys(True, True)) - set(batches[0].keys(True, True)) == {"td_error"}  # the loss's priorities
+    torch.testing.assert_close(batch["td_error"], eager_batch["td_error"], rtol=1e-3, atol=1e-5)
+
+    reads = []
+    for name in ("item", "tolist", "__bool__", "__float__", "__int__", "__index__"):
+        monkeypatch.setattr(torch.Tensor, name, lambda self, *a, _name=name, _original=getattr(torch.Tensor, name), **k:
+                            (reads.append(_name), _original(self, *a, **k))[1])
+    for i in range(5):
+        update(batches[i % 4].clone())
+    monkeypatch.undo()
+    assert reads == []  # none between boundaries, as in the other scopes
+
+    bad = batches[1].clone()
+    bad["next", "reward"][3] = math.inf
+    params = snapshot(loss)
+    moments = {k: v.clone() for k, v in optimizer.state[next(iter(loss.parameters()))].items()}
+    update(bad)  # step 47
+    after = snapshot(loss)
+    online = [k for k in params if not k.startswith("target_")]
+    assert all(torch.equal(params[k], after[k]) for k in online)
+    state = optimizer.state[next(iter(loss.parameters()))]
+    assert all(torch.equal(moments[k], state[k]) for k in moments)
+    with pytest.raises(NonFiniteError, match=r"step 47: loss 'loss_qvalue' is \[inf\] \(not finite\)"):
+        update.check()
+
+
+class _BranchingLoss(PQLLoss):
+    def forward(self, tensordict):
+        if tensordict["next", "reward"].sum() > 0:  # a host read: the graph would hold one branch
+            return super().forward(tensordict)
+        return super().forward(tensordict)
+
+
+def test_one_graph_scope_names_a_loss_it_cannot_trace():
+    loss, optimizer, target = build(loss_cls=_BranchingLoss)
+    update = make_update(loss, optimizer, target, compile=True, scope="graph")
+    params = snapshot(loss)
+    with pytest.raises(RuntimeError, match=r"scope='graph'\): _BranchingLoss could not be traced into one graph .*scope='update'"):
+        update(make_batch())
+    assert all(torch.equal(params[k], v) for k, v in snapshot(loss).items())

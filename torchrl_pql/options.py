@@ -26,7 +26,7 @@ TIME_MODES = ("uniform", "shared")
 TARGETS = ("velocity", "endpoint")
 ACTIVATIONS = ("gelu", "gelu_tanh")  # networks.ACTIVATIONS' keys
 PAPER_HIDDEN_SIZES = (512, 512, 512, 512)
-SCOPES = ("loss", "update")  # what make_update compiles
+SCOPES = ("loss", "update", "graph")  # what make_update compiles
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 LOGGERS = ("csv", "wandb", "tensorboard", "none")
 OPTIMIZERS = ("adam", "adamw")
@@ -168,8 +168,8 @@ class TrainerConfig:
     run_dir: Optional[str] = arg(None, "where logs, checkpoints, metrics and plots go", neutral=True)
     threads: Optional[int] = arg(None, "torch CPU threads", neutral=True)
     compile: bool = arg(False, "torch.compile the update (eager if inductor fails)", neutral=True)
-    compile_scope: str = arg("update", "what is compiled: the whole update function (TorchRL's recipes) or the loss forward alone",
-                             choices=SCOPES, neutral=True)
+    compile_scope: str = arg("graph", "what is compiled: the loss and its gradient as one graph, the whole update function "
+                             "in pieces (TorchRL's recipes) or the loss forward alone", choices=SCOPES, neutral=True)
     compile_mode: str = arg("default", "torch.compile mode (reduce-overhead: CUDA graphs on a GPU)", choices=COMPILE_MODES,
                             neutral=True)
     cudagraphs: bool = arg(False, "capture the update in a CUDA graph (tensordict's CudaGraphModule; CUDA only)", neutral=True)

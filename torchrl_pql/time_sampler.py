@@ -107,9 +107,11 @@ class BetaTimeSampler(TensorDictModuleBase):
         if self.is_uniform:
             time = torch.rand(shape, device=device, dtype=dtype)
         else:
-            alpha = torch.tensor(self.alpha, device=device, dtype=dtype)
-            beta = torch.tensor(self.beta, device=device, dtype=dtype)
-            time = torch.distributions.Beta(alpha, beta).sample(shape)
+            # Beta(alpha, beta).sample(shape) is this op on these concentrations, draw for draw; called directly
+            # because its _Dirichlet autograd.Function cannot run under torch.func transforms (make_update's
+            # scope="graph" takes the loss's gradient with torch.func)
+            concentration = torch.tensor([self.alpha, self.beta], device=device, dtype=dtype)
+            time = torch._sample_dirichlet(concentration.expand(*shape, 2)).select(-1, 0)
         eps = torch.finfo(dtype).eps
         time = time.clamp(eps, 1 - eps)
         return time, self.weight(time)

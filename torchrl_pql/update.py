@@ -53,6 +53,8 @@ class Update:
         function = self._update
         if compile and scope == "update":
             function = torch.compile(function, mode=mode)
+        elif compile and scope == "graph":
+            function = _OneGraph(self, mode)
         if cudagraphs:
             from tensordict.nn import CudaGraphModule
 
@@ -72,24 +74,34 @@ class Update:
         total.backward()
         grads = [p.grad for group in self.optimizer.param_groups for p in group["params"] if p.grad is not None]
         norm = torch.nn.utils.get_total_norm(grads)
+        bad = self._record(terms, norm, self.step, self.first_bad_step, self.first_bad_term, self.first_bad_values)
+        self._take_step(bad)
+        out = losses.detach()
+        out.set("grad_norm", norm.detach())
+        return out
+
+    @staticmethod
+    def _record(terms, norm, step, first_bad_step, first_bad_term, first_bad_values) -> torch.Tensor:
+        """Counts the step and records it if it is the first non-finite one; returns whether no optimizer step is
+        to be taken (this one is non-finite, or one before it was: latched)."""
         finite = torch.stack([*(torch.isfinite(term).all() for term in terms), torch.isfinite(norm)])
         new_bad = ~finite.all()
-        bad = new_bad | (self.first_bad_step != 0)  # latched: from the first bad step on, no step is taken
+        bad = new_bad | (first_bad_step != 0)
+        step.add_(1)
+        first = new_bad & (first_bad_step == 0)
+        first_bad_step.copy_(torch.where(first, step, first_bad_step))
+        first_bad_term.copy_(torch.where(first, torch.argmin(finite.int()), first_bad_term))
+        values = torch.stack([*(term.detach().float().mean() for term in terms), norm.detach().float()])
+        first_bad_values.copy_(torch.where(first, values, first_bad_values))
+        return bad
+
+    def _take_step(self, bad: torch.Tensor) -> None:
         if self.fused:
             self.optimizer.found_inf.copy_(bad.float())
             self.optimizer.step()
         elif not bad:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
             self.optimizer.step()
         self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
-        self.step.add_(1)
-        first = new_bad & (self.first_bad_step == 0)
-        self.first_bad_step.copy_(torch.where(first, self.step, self.first_bad_step))
-        self.first_bad_term.copy_(torch.where(first, torch.argmin(finite.int()), self.first_bad_term))
-        values = torch.stack([*(term.detach().float().mean() for term in terms), norm.detach().float()])
-        self.first_bad_values.copy_(torch.where(first, values, self.first_bad_values))
-        out = losses.detach()
-        out.set("grad_norm", norm.detach())
-        return out
 
     def start_at(self, step: int) -> None:
         """The updates done so far (a resumed run's step): the next update is ``step + 1``."""
@@ -148,6 +160,103 @@ class Update:
         return reason
 
 
+
+class _OneGraph:
+    """``scope="graph"``: the loss, its gradient, the gradient norm and the finite guard as one compiled graph per
+    batch signature (keys, shapes, dtypes); the optimizer step and the target update run after it, eagerly.
+
+    Written here because nothing in torch or torchrl gives a loss module's training step as one graph: torch.compile
+    splits the update at ``backward()`` into graphs that autograd runs (8 for PQL's update, each call paying AOT
+    autograd's runtime wrappers), and dynamo cannot trace ``torch.func.grad`` over a torchrl loss (its
+    ``TensorDictParams.detach()`` makes new ``nn.Parameter`` objects). Here the gradient is ``torch.func.grad_and_value`` of
+    the loss run on the parameters swapped in by tensordict's ``to_module``, traced by ``make_fx`` on fake tensors
+    (nothing runs, and Python that branches on a tensor's value fails instead of being baked into the graph) and
+    compiled by ``torch.compile``.
+    Every trainable parameter receives a gradient (zeros where the loss does not reach it, where the other scopes
+    leave ``.grad`` as None). Keys the loss writes into the batch (``td_error``) are written into the caller's batch.
+    """
+
+    def __init__(self, update: Update, mode: str) -> None:
+        from tensordict import TensorDict
+
+        self.update, self.mode = update, mode
+        params = TensorDict.from_module(update.loss, as_module=False)
+        leaves = list(params.keys(True, True))
+        trainable = [k for k in leaves if isinstance(params.get(k), torch.nn.Parameter) and params.get(k).requires_grad]
+        self.trainable_keys = trainable
+        self.other_keys = [k for k in leaves if k not in trainable]
+        self.parameters = [params.get(k) for k in trainable]
+        # aliases of the same storage: the optimizer's and the target updater's in-place steps show through
+        self.trainable = [t.detach() for t in self.parameters]
+        self.others = [params.get(k).detach() for k in self.other_keys]
+        self.skeleton = params.detach().empty(recurse=True)  # the structure (nested batch sizes) without the tensors
+        self.graphs: dict = {}
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        from tensordict import TensorDict
+
+        items = list(batch.items(True, True))
+        signature = (tuple(batch.batch_size), tuple((key, value.shape, value.dtype, value.device) for key, value in items))
+        entry = self.graphs.get(signature)
+        if entry is None:
+            entry = self.graphs[signature] = self._trace(batch, items)
+        graph, out_keys, out_batch_size, out_device, written = entry
+        u = self.update
+        grads, outs, new, norm, bad = graph(self.trainable, self.others, [value for _, value in items],
+                                            u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
+        for param, grad in zip(self.parameters, grads):
+            param.grad = grad
+        u._take_step(bad)
+        for key, value in zip(written, new):
+            batch.set(key, value)
+        out = TensorDict(dict(zip(out_keys, outs)), batch_size=out_batch_size, device=out_device)
+        out.set("grad_norm", norm)
+        return out
+
+    def _trace(self, batch: TensorDictBase, items: list):
+        from tensordict import TensorDict
+        from torch.fx.experimental.proxy_tensor import make_fx
+
+        u, loss = self.update, self.update.loss
+        keys = [key for key, _ in items]
+        found: dict = {}
+
+        def objective(trainable, others, leaves):
+            params = self.skeleton.empty(recurse=True)
+            for key, value in zip(self.trainable_keys, trainable):
+                params.set(key, value)
+            for key, value in zip(self.other_keys, others):
+                params.set(key, value)
+            inputs = TensorDict(dict(zip(keys, leaves)), batch_size=batch.batch_size, device=batch.device)
+            with params.to_module(loss):
+                losses = loss(inputs)
+            written = [key for key in inputs.keys(True, True) if key not in keys]
+            found.update(out_keys=list(losses.keys(True, True)), out_batch_size=losses.batch_size, out_device=losses.device,
+                         written=written)
+            total = sum(losses.get(key).sum() for key in u.keys)
+            return total, ([losses.get(key).detach() for key in found["out_keys"]], [inputs.get(key).detach() for key in written])
+
+        def step(trainable, others, leaves, *guard):
+            grads, (_, (outs, new)) = torch.func.grad_and_value(objective, has_aux=True)(trainable, others, leaves)
+            # in each parameter's layout, as autograd's .grad is: the fused Adam kernel walks a gradient's memory as
+            # if it were its parameter's (a transposed gradient moved the wrong entries)
+            grads = [g if g.stride() == p.stride() else torch.empty_like(p).copy_(g) for g, p in zip(grads, trainable)]
+            norm = torch.nn.utils.get_total_norm(grads)
+            terms = [outs[found["out_keys"].index(key)] for key in u.keys]
+            bad = u._record(terms, norm, *guard)
+            return grads, outs, new, norm, bad
+
+        guard = (u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
+        try:
+            traced = make_fx(step, tracing_mode="fake")(self.trainable, self.others, [value for _, value in items], *guard)
+        except Exception as err:  # a loss with Python control flow on tensor values, say: no single graph exists
+            raise RuntimeError(f"make_update(scope='graph'): {type(loss).__name__} could not be traced into one graph "
+                               f"({type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}); scope='update' "
+                               "compiles it in pieces") from err
+        return (torch.compile(traced, mode=self.mode), found["out_keys"], found["out_batch_size"], found["out_device"],
+                found["written"])
+
+
 def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compile: bool = True,
                 mode: str = "default", cudagraphs: bool = False, cudagraph_warmup: int = 50, scope: str = "update") -> Update:
     """One training update as one function: ``update(batch)`` does ``zero_grad``, the loss, the backward of the sum of
@@ -166,8 +275,11 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
         mode (str): the compile mode. Defaults to ``"default"``.
         scope (str): what is compiled. ``"update"``: the whole function (TorchRL's recipes; dynamo splits it at the
             backward and around the optimizer, and the finite checks fuse into the post-backward graph); ``"loss"``: the
-            loss forward alone (AOT compiles its backward), the rest eager (``benchmarks/speed.py --grid scope`` times
-            the two); on a GPU ``cudagraphs=True`` captures the whole function either way. Defaults to ``"update"``.
+            loss forward alone (AOT compiles its backward), the rest eager; ``"graph"``: the loss, its gradient
+            (``torch.func``) and the finite checks as one graph, traced once per batch signature, the optimizer and
+            target steps eager after it (fewer calls per step: 1.6x ``"update"``'s steps/s at ``[64, 64]`` on a CPU,
+            1.05x at ``[256, 256]``; ``benchmarks/speed.py --grid scope`` times the three; measured on CPUs only).
+            ``cudagraphs=True`` captures the whole function on a GPU. Defaults to ``"update"``.
         cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the optimizer with
             ``capturable=True``). Defaults to False.
         cudagraph_warmup (int): eager calls before a CUDA graph is captured. Defaults to 50.
