@@ -1,8 +1,8 @@
 """What one update executes on a CPU, torch against JAX, op by op, and what each class of op costs.
 
-For PQL's compiled ``make_update``, torchrl's ``FQLLoss`` through the same ``make_update``, FQL's update in JAX
-(``jax_fql.py``, jitted) and the floor of both (a plain-MLP regression step: 33 -> H -> H -> 5, GELU, Adam; torch
-compiled whole, and eager; JAX jitted), at ``[64, 64]`` batch 64 and ``[256, 256]`` batch 256, each thread count in a
+For PQL's compiled ``make_update`` (``scope="update"`` and ``"graph"``), torchrl's ``FQLLoss`` through
+``make_update``, FQL's update in JAX (``jax_fql.py``, jitted) and the floor of both (a plain-MLP regression step:
+33 -> H -> H -> 5, GELU, Adam; torch compiled whole, as one gradient graph, and eager; JAX jitted), at ``[64, 64]`` batch 64 and ``[256, 256]`` batch 256, each thread count in a
 process of its own pinned to that many cores (``taskset``; torch threads and XLA's Eigen pool set to match):
 
 - steps/s, unprofiled: the contenders of one process alternate in rounds (``--rounds`` x ``--steps``), medians;
@@ -43,6 +43,8 @@ OBS, ACT = 28, 5  # cube-single
 PQL, FQL, MLP, MLP_EAGER, JAX_FQL, JAX_MLP = ("pql make_update (compiled)", "torchrl FQLLoss make_update (compiled)",
                                              "mlp step (torch, compiled)", "mlp step (torch, eager)",
                                              "fql update (jax, jit)", "mlp step (jax, jit)")
+PQL_GRAPH, MLP_GRAPH = "pql make_update (compiled, scope='graph')", "mlp step (torch, one graph)"
+COLUMNS = [PQL, PQL_GRAPH, FQL, JAX_FQL, MLP, MLP_GRAPH, MLP_EAGER, JAX_MLP]
 GEMMS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_addmm_activation", "aten::linear", "aten::matmul"}
 WRAPPERS = {"Pregraph bytecode", "AOTDispatcher Runtime Wrapper Prologue", "CompiledFunction", "CompiledFunctionBackward"}
 
@@ -51,7 +53,8 @@ WRAPPERS = {"Pregraph bytecode", "AOTDispatcher Runtime Wrapper Prologue", "Comp
 
 class TorchMLP:
     """The floor: one regression step of a plain MLP, as ``make_update`` is built (zero_grad, loss, backward, fused
-    Adam), compiled whole or eager."""
+    Adam), compiled whole or eager; or as ``scope="graph"`` builds it (``compiled="graph"``: the loss's
+    ``torch.func`` gradient compiled as one graph, the fused Adam step eager after it)."""
 
     def __init__(self, hidden, batch, compiled):
         import torch
@@ -64,8 +67,28 @@ class TorchMLP:
         self.net = torch.nn.Sequential(*layers)
         self.optim = torch.optim.Adam(self.net.parameters(), 3e-4, fused=True)
         self.x, self.y = torch.randn(batch, OBS + ACT), torch.randn(batch, ACT)
-        self.name = MLP if compiled else MLP_EAGER
-        self.run = torch.compile(self._step) if compiled else self._step
+        self.name = MLP_GRAPH if compiled == "graph" else MLP if compiled else MLP_EAGER
+        self.run = self._graph_step if compiled == "graph" else torch.compile(self._step) if compiled else self._step
+        if compiled == "graph":
+            self.params = dict(self.net.named_parameters())
+            self.detached = {k: v.detach() for k, v in self.params.items()}
+
+            def objective(params, x, y):
+                return (torch.func.functional_call(self.net, params, (x,)) - y).square().mean()
+
+            def gradient(params, x, y):  # in each parameter's layout, as make_update's graph returns it
+                grads, loss = torch.func.grad_and_value(objective)(params, x, y)
+                return {k: g if g.stride() == params[k].stride() else torch.empty_like(params[k]).copy_(g)
+                        for k, g in grads.items()}, loss
+
+            self.grad = torch.compile(gradient)
+
+    def _graph_step(self, x, y):
+        grads, loss = self.grad(self.detached, x, y)
+        for key, param in self.params.items():
+            param.grad = grads[key]
+        self.optim.step()
+        return loss
 
     def _step(self, x, y):
         self.optim.zero_grad(set_to_none=True)
@@ -79,12 +102,12 @@ class TorchMLP:
 
 
 class TorchUpdate:
-    """``make_update`` over PQLLoss or FQLLoss (``speed.Contender``), compiled whole."""
+    """``make_update`` over PQLLoss or FQLLoss (``speed.Contender``), compiled whole (or as one graph)."""
 
     def __init__(self, name, hidden, batch):
         from speed import Contender, make_batch
 
-        setting = None if name == FQL else {}
+        setting = None if name == FQL else {"scope": "graph"} if name == PQL_GRAPH else {}
         self.contender = Contender(name, setting, hidden, OBS, ACT, "cpu", True)
         self.batch, self.name = make_batch(batch, OBS, ACT, "cpu"), name
 
@@ -259,15 +282,17 @@ def child(args) -> list[dict]:
     rows = []
     for size in args.sizes:
         hidden, batch = CASES[size]
-        contenders = [TorchUpdate(PQL, hidden, batch), TorchUpdate(FQL, hidden, batch), JaxStep(JAX_FQL, hidden, batch),
-                      TorchMLP(hidden, batch, True), TorchMLP(hidden, batch, False), JaxStep(JAX_MLP, hidden, batch)]
+        contenders = [TorchUpdate(PQL, hidden, batch), TorchUpdate(PQL_GRAPH, hidden, batch), TorchUpdate(FQL, hidden, batch),
+                      JaxStep(JAX_FQL, hidden, batch),
+                      TorchMLP(hidden, batch, True), TorchMLP(hidden, batch, "graph"), TorchMLP(hidden, batch, False),
+                      JaxStep(JAX_MLP, hidden, batch)]
         for c in contenders:
             for _ in range(3):  # compile, and the optimizer's state
                 c.step()
         times = {c.name: [] for c in contenders}
         for _ in range(args.rounds):
             for c in contenders:
-                steps = args.steps * (10 if c.name in (MLP, MLP_EAGER, JAX_MLP) else 1)
+                steps = args.steps * (10 if c.name in (MLP, MLP_GRAPH, MLP_EAGER, JAX_MLP) else 1)
                 start = time.perf_counter()
                 for _ in range(steps):
                     c.step()
@@ -290,16 +315,16 @@ def to_markdown(result) -> str:
              "- each thread count a process of its own, pinned to that many cores; steps/s unprofiled (alternating rounds, "
              "medians); ops and microseconds per step from a profile (exclusive time per class, profiler on)", ""]
     rows = result["rows"]
-    lines += ["| threads | hidden, batch | " + " | ".join([PQL, FQL, JAX_FQL, MLP, MLP_EAGER, JAX_MLP]) + " | PQL / JAX FQL |",
-              "|---|---|" + "---:|" * 7]
+    lines += ["| threads | hidden, batch | " + " | ".join(COLUMNS) + " | PQL / JAX FQL | PQL one graph / JAX FQL |",
+              "|---|---|" + "---:|" * (len(COLUMNS) + 2)]
     for (threads, hidden, batch), group in _groups(rows).items():
         speed = {r["contender"]: r["steps_per_s"] for r in group}
-        lines.append(f"| {threads} | {hidden}, {batch} | " + " | ".join(f"{speed[n]:.1f}" for n in
-                     [PQL, FQL, JAX_FQL, MLP, MLP_EAGER, JAX_MLP]) + f" | {speed[PQL] / speed[JAX_FQL]:.2f}x |")
+        lines.append(f"| {threads} | {hidden}, {batch} | " + " | ".join(f"{speed[n]:.1f}" for n in COLUMNS)
+                     + f" | {speed[PQL] / speed[JAX_FQL]:.2f}x | {speed[PQL_GRAPH] / speed[JAX_FQL]:.2f}x |")
     lines.append("")
     for (threads, hidden, batch), group in _groups(rows).items():
         by = {r["contender"]: r for r in group}
-        for torch_name, jax_name in ((PQL, JAX_FQL), (MLP, JAX_MLP)):
+        for torch_name, jax_name in ((PQL, JAX_FQL), (PQL_GRAPH, JAX_FQL), (MLP, JAX_MLP), (MLP_GRAPH, JAX_MLP)):
             t, j = by[torch_name], by[jax_name]
             lines += [f"## {torch_name} against {jax_name}: {hidden}, batch {batch}, {threads} thread(s)", "",
                       f"steps/s {t['steps_per_s']:.1f} against {j['steps_per_s']:.1f}; profiled step "

@@ -43,6 +43,7 @@ from torchrl_pql.update import make_update
 SHAPES = {"cube-single": (28, 5), "ant": (29, 8), "adroit": (46, 30), "humanoid": (69, 21)}
 SIZES = {"paper": (512, 512, 512, 512), "cpu": (256, 256), "embedded": (128, 128), "small": (64, 64)}
 PREVIOUS = "pql default, previous step (compiled loss; eager backward, Adam, target; 2 host reads)"
+GRAPH = "pql default, one graph (scope='graph')"
 SETTINGS = {
     "fql (torchrl FQLLoss)": None,
     "pql no regularizer": dict(jacobian_regularizer=None),
@@ -59,11 +60,15 @@ SETTINGS = {
     # The release before make_update: only the loss compiled, the rest eager, the finite checks on the host.
     PREVIOUS: dict(step="previous"),
     "pql default, the loss alone compiled (scope='loss')": dict(scope="loss"),
+    # The trainer's default: the loss and its gradient as one graph, the optimizer and target steps eager after it.
+    GRAPH: dict(scope="graph"),
+    "fql (torchrl FQLLoss), one graph (scope='graph')": dict(loss="fql", scope="graph"),
 }
 COMPILE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", "pql hutchinson 1 shared"]
 QUICK_SETTINGS = [*COMPILE_SETTINGS, "pql hutchinson 1, 1/4 of the batch", "fql (torchrl FQLLoss), tanh GELU", "pql default, tanh GELU"]
-UPDATE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", PREVIOUS]
-SCOPE_SETTINGS = ["pql hutchinson 1 uniform (default)", "pql default, the loss alone compiled (scope='loss')", PREVIOUS]
+UPDATE_SETTINGS = ["fql (torchrl FQLLoss)", "pql hutchinson 1 uniform (default)", PREVIOUS, GRAPH,
+                   "fql (torchrl FQLLoss), one graph (scope='graph')"]
+SCOPE_SETTINGS = ["pql hutchinson 1 uniform (default)", "pql default, the loss alone compiled (scope='loss')", GRAPH, PREVIOUS]
 GRIDS = {
     # (size, shape, batch, settings)
     "scope": [(size, "cube-single", batch, SCOPE_SETTINGS) for size, batch in (("small", 64), ("embedded", 256), ("cpu", 256))],
