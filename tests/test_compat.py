@@ -1,9 +1,11 @@
 """Each third-party patch of ``torchrl_pql._compat``: that it mends what it names, and that what it
 mends is still broken upstream (a test here failing on an upgrade says the patch can go)."""
+import contextlib
 import os
 
 import numpy as np
 import pytest
+import torch
 from helpers import create_minari_dataset
 from test_datasets import d4rl_file, serve_d4rl  # noqa: F401  (a fixture, and D4RL's server as a stub)
 
@@ -193,3 +195,31 @@ def test_set_offline_fraction_sets_the_share_torchrl_samples():
     buffer.extend(TensorDict({"x": torch.ones(10)}, [10]))
     set_offline_fraction(buffer, 0.25)
     assert buffer.offline_fraction == 0.25 and buffer.sample()["x"].sum() == 6  # 2 of 8 rows offline
+
+
+
+def _trace_two_signatures(graph_update):
+    """Traces ``make_update(scope="graph")``'s update for two batch signatures (no compile: tracing alone)."""
+    from helpers import make_batch
+
+    batch = make_batch()
+    graph_update._trace(batch, list(batch.items(True, True)))
+    grown = batch.clone().set("td_error", torch.zeros(batch.batch_size))  # the batch the loss has written into
+    graph_update._trace(grown, list(grown.items(True, True)))
+    return batch
+
+
+def test_a_trace_seen_as_compiled_leaves_no_fake_tensor_in_tensordicts_lock_cache(monkeypatch):
+    # The loss's critic parameters are a locked TensorDictParams whose detach() is cached (FQLLoss' actor loss calls it).
+    from test_update import build
+
+    import torchrl_pql._compat as compat
+    from torchrl_pql.update import make_update
+
+    loss, optimizer, target = build(hidden=(16, 16))
+    batch = _trace_two_signatures(make_update(loss, optimizer, target, scope="graph")._function)
+    assert torch.isfinite(loss(batch)["loss_qvalue"])  # eager code after the traces gets real tensors
+    monkeypatch.setattr(compat, "traced_as_compiled", contextlib.nullcontext)
+    loss, optimizer, target = build(hidden=(16, 16))
+    with pytest.raises(RuntimeError, match="Mixing fake modes"):  # unflagged, the second trace meets the first one's
+        _trace_two_signatures(make_update(loss, optimizer, target, scope="graph")._function)

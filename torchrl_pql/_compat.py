@@ -10,7 +10,8 @@ for, and has a test in ``tests/test_compat.py`` that fails when the patch stops 
 - :func:`quiet_hub_retries`: huggingface_hub warns on every retry of a failed download;
 - :func:`headless_mujoco_gl`: MuJoCo picks its OpenGL backend once, when first imported;
 - :func:`submitit_requeue_signal`: submitit says nowhere public which signal requeues a job;
-- :func:`set_offline_fraction`: torchrl's offline/online buffer has no setter for its offline share.
+- :func:`set_offline_fraction`: torchrl's offline/online buffer has no setter for its offline share;
+- :func:`traced_as_compiled`: a ``make_fx`` trace is not flagged as compiling, so tensordict caches reads in it.
 """
 from __future__ import annotations
 
@@ -182,3 +183,18 @@ def set_offline_fraction(buffer, fraction: float) -> None:
     if not hasattr(buffer, "_offline_fraction"):
         raise RuntimeError("torchrl's OfflineToOnlineReplayBuffer keeps no _offline_fraction: update _compat.set_offline_fraction")
     buffer._offline_fraction = fraction
+
+
+@contextlib.contextmanager
+def traced_as_compiled():
+    """A ``make_fx`` trace that libraries see as a compile (``torch.compiler.is_compiling()`` true), as torch.export's
+    non-strict trace is.
+
+    A locked tensordict (a loss's ``TensorDictParams``) caches what some methods return, ``detach()`` among them, except
+    while compiling. Under an unflagged trace the cache keeps the trace's fake tensors: the next trace then mixes two fake
+    modes, and eager code after it gets fake tensors back (``make_update(scope="graph")`` traces once per batch
+    signature). torch's own context for a compile session sets the flag; torch has no public one. Waits for a public
+    way to flag a trace (or for tensordict to skip its cache under ``make_fx``).
+    """
+    with torch.compiler._compile_session_context():
+        yield

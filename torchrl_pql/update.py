@@ -246,9 +246,12 @@ class _OneGraph:
             bad = u._record(terms, norm, *guard)
             return grads, outs, new, norm, bad
 
+        from torchrl_pql._compat import traced_as_compiled
+
         guard = (u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
         try:
-            traced = make_fx(step, tracing_mode="fake")(self.trainable, self.others, [value for _, value in items], *guard)
+            with traced_as_compiled():  # or tensordict's lock caches would keep the trace's fake tensors
+                traced = make_fx(step, tracing_mode="fake")(self.trainable, self.others, [value for _, value in items], *guard)
         except Exception as err:  # a loss with Python control flow on tensor values, say: no single graph exists
             raise RuntimeError(f"make_update(scope='graph'): {type(loss).__name__} could not be traced into one graph "
                                f"({type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}); scope='update' "
