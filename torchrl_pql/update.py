@@ -75,7 +75,13 @@ class Update:
         grads = [p.grad for group in self.optimizer.param_groups for p in group["params"] if p.grad is not None]
         norm = torch.nn.utils.get_total_norm(grads)
         bad = self._record(terms, norm, self.step, self.first_bad_step, self.first_bad_term, self.first_bad_values)
-        self._take_step(bad)
+        # the optimizer and target steps written here, not in a method: dynamo breaks the graph at optimizer.step, and a
+        # break inside a nested call compiled the target update leaf by leaf (46 frames a step instead of 8)
+        if self.fused:  # the fused Adam(W) kernel skips its step where found_inf is 1
+            self.optimizer.found_inf.copy_(bad.float())
+        if self.fused or not bad:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
+            self.optimizer.step()
+        self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
         out = losses.detach()
         out.set("grad_norm", norm.detach())
         return out
@@ -94,14 +100,6 @@ class Update:
         values = torch.stack([*(term.detach().float().mean() for term in terms), norm.detach().float()])
         first_bad_values.copy_(torch.where(first, values, first_bad_values))
         return bad
-
-    def _take_step(self, bad: torch.Tensor) -> None:
-        if self.fused:
-            self.optimizer.found_inf.copy_(bad.float())
-            self.optimizer.step()
-        elif not bad:  # no found_inf outside the fused kernels: this optimizer costs one host read per step
-            self.optimizer.step()
-        self.target_updater.step()  # toward unchanged weights on a skipped step: the targets stay finite
 
     def start_at(self, step: int) -> None:
         """The updates done so far (a resumed run's step): the next update is ``step + 1``."""
@@ -206,7 +204,11 @@ class _OneGraph:
                                             u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
         for param, grad in zip(self.parameters, grads):
             param.grad = grad
-        u._take_step(bad)
+        if u.fused:  # as in Update._update
+            u.optimizer.found_inf.copy_(bad.float())
+        if u.fused or not bad:
+            u.optimizer.step()
+        u.target_updater.step()
         for key, value in zip(written, new):
             batch.set(key, value)
         out = TensorDict(dict(zip(out_keys, outs)), batch_size=out_batch_size, device=out_device)
