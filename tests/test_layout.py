@@ -7,8 +7,8 @@ import pathlib
 import torchrl_pql
 
 LAYERS = [
-    {"options", "extras", "signals", "process"},
-    {"_compat", "checkpoints", "jacobian", "time_sampler", "networks", "update", "presets", "report", "data.common"},
+    {"options", "extras", "signals", "process", "_compat"},  # _compat imports no module of the package
+    {"checkpoints", "jacobian", "time_sampler", "networks", "update", "presets", "report", "data.common"},
     {"data.ogbench", "data.minari", "data.d4rl", "loss"},
     {"data", "data.generate", "config"},
     {"evaluate", "rundir"},
