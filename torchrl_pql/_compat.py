@@ -193,7 +193,7 @@ def traced_as_compiled():
     A locked tensordict (a loss's ``TensorDictParams``) caches what some methods return, ``detach()`` among them, except
     while compiling. Under an unflagged trace the cache keeps the trace's fake tensors: the next trace then mixes two fake
     modes, and eager code after it gets fake tensors back (``make_update(scope="graph")`` traces once per batch
-    signature). torch's own context for a compile session sets the flag; torch has no public one. Waits for a public
+    signature). torch's own context for a compile run sets the flag; torch has no public one. Waits for a public
     way to flag a trace (or for tensordict to skip its cache under ``make_fx``).
     """
     with torch.compiler._compile_session_context():

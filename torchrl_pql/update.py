@@ -158,7 +158,6 @@ class Update:
         return reason
 
 
-
 class _OneGraph:
     """``scope="graph"``: the loss, its gradient, the gradient norm and the finite guard as one compiled graph per
     batch signature (keys, shapes, dtypes); the optimizer step and the target update run after it, eagerly.
@@ -219,6 +218,8 @@ class _OneGraph:
         from tensordict import TensorDict
         from torch.fx.experimental.proxy_tensor import make_fx
 
+        from torchrl_pql._compat import traced_as_compiled
+
         u, loss = self.update, self.update.loss
         keys = [key for key, _ in items]
         found: dict = {}
@@ -247,8 +248,6 @@ class _OneGraph:
             terms = [outs[found["out_keys"].index(key)] for key in u.keys]
             bad = u._record(terms, norm, *guard)
             return grads, outs, new, norm, bad
-
-        from torchrl_pql._compat import traced_as_compiled
 
         guard = (u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
         try:
