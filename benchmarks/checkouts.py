@@ -1,8 +1,8 @@
-"""The embedded default through the trainer, two checkouts of this repository side by side: old and new
-alternating, each run a fresh process with an empty inductor cache, so its wall time counts the compile.
+"""The embedded default through the trainer, two or more checkouts of this repository side by side, alternating,
+each run a fresh process with an empty inductor cache, so its wall time counts the compile.
 
     git worktree add ../before <commit>
-    python benchmarks/checkouts.py ../before . --data-dir DIR [--steps 3000] [--rounds 2]
+    python benchmarks/checkouts.py ../before [../other ...] . --data-dir DIR [--steps 3000] [--rounds 2]
 
 DIR holds `torchrl-pql generate cube-single --episodes 150 --data-dir DIR` (the embedded default's data; generated
 once, outside the timing). Each run is `python -m torchrl_pql train --data-dir DIR --steps N --eval-episodes 0` with
@@ -38,11 +38,13 @@ def run(checkout: pathlib.Path, data_dir: str, steps: int, folder: pathlib.Path)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("checkouts", nargs=2, type=pathlib.Path, help="old and new checkout (their repository roots)")
+    parser.add_argument("checkouts", nargs="+", type=pathlib.Path, help="two or more checkouts (their repository roots), oldest first")
     parser.add_argument("--data-dir", required=True)
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
+    if len(args.checkouts) < 2:
+        parser.error("checkouts: give two or more, to compare")
     checkouts = [path.resolve() for path in args.checkouts]
     results = {path: [] for path in checkouts}
     with tempfile.TemporaryDirectory() as folder:

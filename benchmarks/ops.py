@@ -2,13 +2,15 @@
 
 For PQL's compiled ``make_update`` (``scope="update"`` and ``"graph"``), torchrl's ``FQLLoss`` through
 ``make_update``, FQL's update in JAX (``jax_fql.py``, jitted) and the floor of both (a plain-MLP regression step:
-33 -> H -> H -> 5, GELU, Adam; torch compiled whole, as one gradient graph, and eager; JAX jitted), at ``[64, 64]`` batch 64 and ``[256, 256]`` batch 256, each thread count in a
-process of its own pinned to that many cores (``taskset``; torch threads and XLA's Eigen pool set to match):
+33 -> H -> H -> 5, GELU, Adam; torch compiled whole, as one gradient graph as ``scope="graph"`` builds it, and eager;
+JAX jitted), at ``[64, 64]`` batch 64 and ``[256, 256]`` batch 256, each thread count in a process of its own pinned
+to that many cores (``taskset``; torch threads and XLA's Eigen pool set to match):
 
 - steps/s, unprofiled: the contenders of one process alternate in rounds (``--rounds`` x ``--steps``), medians;
 - ops per step by class, and their time, from a profile of ``--profiled`` steps: for torch, ``torch.profiler`` with
   inductor's kernel profile on (each generated C++ kernel a record): dynamo frames and their guard checks, the AOT
-  graphs' Python wrappers, inductor kernels, extern GEMMs (aten mm/addmm/bmm), the other aten ops a graph calls,
+  graphs' wrappers (Python; C++ under ``cpp_wrapper``, as ``scope="graph"`` compiles on a CPU), inductor kernels,
+  extern GEMMs (aten mm/addmm/bmm, or the C++ wrapper's ``aoti_torch_cpu_*mm*`` calls), the other aten ops a graph calls,
   aten ops run outside any compiled graph (the optimizer's foreach and fused-Adam calls, autograd's gradient
   accumulation), autograd's engine; for JAX, ``jax.profiler``'s trace of XLA's executed thunks, classed by the
   optimized HLO instruction each one runs (GEMMs: dot and YNNPACK/oneDNN fusions; loop and reduction fusions; copies;
@@ -76,17 +78,25 @@ class TorchMLP:
             def objective(params, x, y):
                 return (torch.func.functional_call(self.net, params, (x,)) - y).square().mean()
 
-            def gradient(params, x, y):  # in each parameter's layout, as make_update's graph returns it
-                grads, loss = torch.func.grad_and_value(objective)(params, x, y)
-                return {k: g if g.stride() == params[k].stride() else torch.empty_like(params[k]).copy_(g)
-                        for k, g in grads.items()}, loss
+            import torch._inductor
+            from torch.fx.experimental.proxy_tensor import make_fx
 
-            self.grad = torch.compile(gradient)
+            keys = list(self.params)
+
+            def gradient(*flat):  # flat in and out, each gradient in its parameter's layout, as make_update's graph
+                params = dict(zip(keys, flat[:len(keys)]))
+                grads, loss = torch.func.grad_and_value(objective)(params, *flat[len(keys):])
+                return [*(g if g.stride() == params[k].stride() else torch.empty_like(params[k]).copy_(g)
+                          for k, g in grads.items()), loss]
+
+            example = [*self.detached.values(), self.x, self.y]
+            traced = make_fx(gradient, tracing_mode="fake")(*example)
+            self.grad = torch._inductor.compile(traced, example, options={"cpp_wrapper": True})  # as make_update's
 
     def _graph_step(self, x, y):
-        grads, loss = self.grad(self.detached, x, y)
-        for key, param in self.params.items():
-            param.grad = grads[key]
+        *grads, loss = self.grad(*self.detached.values(), x, y)
+        for param, grad in zip(self.params.values(), grads):
+            param.grad = grad
         self.optim.step()
         return loss
 
@@ -192,14 +202,14 @@ def torch_classes(contender, steps) -> tuple[dict, float]:
         if name == "TorchDynamo Cache Lookup":
             return "guard checks (one set per frame)"
         if name in WRAPPERS or name.startswith("## Call CompiledFxGraph"):
-            return "AOT graph calls (Python wrappers)"
+            return "AOT graph calls (their wrappers)"
         if "cpp_fused" in name:
             return "inductor kernels"
         if name.startswith("autograd::engine") or name.startswith("torch::autograd"):
             return "autograd engine (AccumulateGrad, node dispatch)"
         if name.startswith("Optimizer."):
             return "optimizer's Python (zero_grad, step)"
-        if name in GEMMS:
+        if name in GEMMS or (name.startswith("aoti_torch_cpu_") and "mm" in name):  # the C++ wrapper's calls
             return "GEMMs (aten, MKL/oneDNN)"
         if name.startswith("aten::"):
             return "aten ops a graph calls" if inside_graph(e) else "aten ops outside any graph"

@@ -281,14 +281,21 @@ def test_non_finite_gradient_stops_before_the_update(tmp_path, monkeypatch):
 
 def test_compile_failure_falls_back_to_eager(tmp_path, monkeypatch):
     # A machine where inductor cannot build (no C++ compiler) still trains: eagerly, with a warning.
+    # torch.compile (scopes "update" and "loss") and inductor called directly (scope "graph", the default) both break.
+    import torch._inductor
+
     def broken_compile(module, **kwargs):
         def call(*args, **kw):
             raise torch._dynamo.exc.BackendCompilerFailed("inductor", RuntimeError("no C++ compiler"), None)
         return call
 
+    def broken_inductor(gm, example_inputs, options=None):
+        raise RuntimeError("no C++ compiler")
+
     data = synthetic_dataset()
     eager = train(config(tmp_path / "eager", steps=5), data)
     monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setattr(torch._inductor, "compile", broken_inductor)
     messages = []
     fallback = train(config(tmp_path / "compiled", steps=5, compile=True), data, log=messages.append)
     assert any("torch.compile failed" in m and "no C++ compiler" in m for m in messages)

@@ -160,7 +160,7 @@ class Update:
 
 class _OneGraph:
     """``scope="graph"``: the loss, its gradient, the gradient norm and the finite guard as one compiled graph per
-    batch signature (keys, shapes, dtypes); the optimizer step and the target update run after it, eagerly.
+    batch signature (keys, shapes, strides, dtypes); the optimizer step and the target update run after it, eagerly.
 
     Written here because nothing in torch or torchrl gives a loss module's training step as one graph: torch.compile
     splits the update at ``backward()`` into graphs that autograd runs (8 for PQL's update, each call paying AOT
@@ -168,7 +168,7 @@ class _OneGraph:
     ``TensorDictParams.detach()`` makes new ``nn.Parameter`` objects). Here the gradient is ``torch.func.grad_and_value`` of
     the loss run on the parameters swapped in by tensordict's ``to_module``, traced by ``make_fx`` on fake tensors
     (nothing runs, and Python that branches on a tensor's value fails instead of being baked into the graph) and
-    compiled by ``torch.compile``.
+    compiled by inductor (``torch._inductor.compile``; see :meth:`_compile`).
     Every trainable parameter receives a gradient (zeros where the loss does not reach it, where the other scopes
     leave ``.grad`` as None). Keys the loss writes into the batch (``td_error``) are written into the caller's batch.
     """
@@ -193,14 +193,19 @@ class _OneGraph:
         from tensordict import TensorDict
 
         items = list(batch.items(True, True))
-        signature = (tuple(batch.batch_size), tuple((key, value.shape, value.dtype, value.device) for key, value in items))
+        # with the strides: inductor's code is specialized to its inputs' layout, and no dynamo guard checks it
+        signature = (tuple(batch.batch_size),
+                     tuple((key, value.shape, value.stride(), value.dtype, value.device) for key, value in items))
         entry = self.graphs.get(signature)
         if entry is None:
-            entry = self.graphs[signature] = self._trace(batch, items)
+            traced, example, *found = self._trace(batch, items)
+            entry = self.graphs[signature] = (self._compile(traced, example), *found)
         graph, out_keys, out_batch_size, out_device, written = entry
         u = self.update
-        grads, outs, new, norm, bad = graph(self.trainable, self.others, [value for _, value in items],
-                                            u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
+        flat = graph(*self.trainable, *self.others, *(value for _, value in items),
+                     u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
+        n, m = len(self.parameters), len(out_keys)
+        grads, outs, new, (norm, bad) = flat[:n], flat[n:n + m], flat[n + m:-2], flat[-2:]
         for param, grad in zip(self.parameters, grads):
             param.grad = grad
         if u.fused:  # as in Update._update
@@ -239,7 +244,11 @@ class _OneGraph:
             total = sum(losses.get(key).sum() for key in u.keys)
             return total, ([losses.get(key).detach() for key in found["out_keys"]], [inputs.get(key).detach() for key in written])
 
-        def step(trainable, others, leaves, *guard):
+        sizes = (len(self.trainable), len(self.others), len(items))
+
+        def step(*flat):  # flat in and out: the compiled graph takes and returns a list, unpacked by __call__
+            trainable, others = list(flat[:sizes[0]]), list(flat[sizes[0]:sizes[0] + sizes[1]])
+            leaves, guard = list(flat[sizes[0] + sizes[1]:sum(sizes)]), flat[sum(sizes):]
             grads, (_, (outs, new)) = torch.func.grad_and_value(objective, has_aux=True)(trainable, others, leaves)
             # in each parameter's layout, as autograd's .grad is: the fused Adam kernel walks a gradient's memory as
             # if it were its parameter's (a transposed gradient moved the wrong entries)
@@ -247,18 +256,31 @@ class _OneGraph:
             norm = torch.nn.utils.get_total_norm(grads)
             terms = [outs[found["out_keys"].index(key)] for key in u.keys]
             bad = u._record(terms, norm, *guard)
-            return grads, outs, new, norm, bad
+            return [*grads, *outs, *new, norm, bad]
 
-        guard = (u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values)
+        flat = [*self.trainable, *self.others, *(value for _, value in items),
+                u.step, u.first_bad_step, u.first_bad_term, u.first_bad_values]
         try:
             with traced_as_compiled():  # or tensordict's lock caches would keep the trace's fake tensors
-                traced = make_fx(step, tracing_mode="fake")(self.trainable, self.others, [value for _, value in items], *guard)
+                traced = make_fx(step, tracing_mode="fake")(*flat)
         except Exception as err:  # a loss with Python control flow on tensor values, say: no single graph exists
             raise RuntimeError(f"make_update(scope='graph'): {type(loss).__name__} could not be traced into one graph "
                                f"({type(err).__name__}: {(str(err).splitlines() or [''])[0][:200]}); scope='update' "
                                "compiles it in pieces") from err
-        return (torch.compile(traced, mode=self.mode), found["out_keys"], found["out_batch_size"], found["out_device"],
-                found["written"])
+        return traced, flat, found["out_keys"], found["out_batch_size"], found["out_device"], found["written"]
+
+    def _compile(self, traced, example: list):
+        """Inductor compiles the traced graph directly: no dynamo frame or guard set per call (``__call__``'s signature
+        is the guard). On a CPU with its C++ wrapper, which calls the kernels and GEMMs from C++, not Python: 1.2-1.3x
+        the steps/s at ``[64, 64]`` (``benchmarks/ops.py``)."""
+        import torch._inductor
+
+        options = {**torch._inductor.list_mode_options(self.mode),
+                   **({"cpp_wrapper": True} if self.update.step.device.type == "cpu" else {})}
+        try:
+            return torch._inductor.compile(traced, example, options=options)
+        except Exception as err:  # as torch.compile reports a backend's failure (no C++ compiler, say)
+            raise torch._dynamo.exc.BackendCompilerFailed(torch._inductor.compile, err, None) from err
 
 
 def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compile: bool = True,
