@@ -241,6 +241,26 @@ def test_one_graph_scope_matches_eager_writes_td_error_and_skips_a_non_finite_st
         update.check()
 
 
+def test_one_graph_scope_traces_a_batch_laid_out_otherwise_anew(monkeypatch):
+    # Inductor's code is specialized to its inputs' strides and no dynamo guard checks them: the batch signature does.
+    from torchrl_pql.update import _OneGraph
+
+    monkeypatch.setattr(_OneGraph, "_compile", lambda self, traced, example: traced)  # the traced graph, run eagerly
+    batch = make_batch()
+    column_major = batch.clone().set("observation", batch["observation"].t().contiguous().t())  # the same values
+    outs, graphs = [], []
+    for second in (batch, column_major):
+        loss, optimizer, target = build(hidden=(16, 16))
+        update = make_update(loss, optimizer, target, compile=True, scope="graph")
+        update(batch.clone())
+        torch.manual_seed(3)
+        outs.append(update(second.clone()))
+        graphs.append(len(update._function.graphs))
+    assert graphs == [1, 2]
+    for key in outs[0].keys():
+        torch.testing.assert_close(outs[1][key], outs[0][key], msg=key)
+
+
 class _BranchingLoss(PQLLoss):
     def forward(self, tensordict):
         if tensordict["next", "reward"].sum() > 0:  # a host read: the graph would hold one branch
