@@ -6,12 +6,15 @@ each way by replacing ``_OneGraph._compile``:
 - ``torch.compile``: dynamo re-traces the graph module, a frame and a guard set per call (the first release of the scope);
 - ``inductor``: ``torch._inductor.compile`` on the traced graph, its Python wrapper;
 - ``inductor-cpp``: the same with inductor's C++ wrapper, which calls the kernels and GEMMs from C++ (what the scope
-  does on a CPU).
+  does on a CPU);
+- ``softupdate-step``: ``inductor-cpp`` with the target update as ``SoftUpdate.step`` itself, instead of the one foreach
+  lerp it runs over lists made once (``_compat.soft_update``, what the scope does).
 
 PQL's default loss at obs/act 28/5, fused Adam, ``SoftUpdate``; one thread, the variants' rounds alternating in one
 process, medians of the per-round ratios to the first variant.
 
     python benchmarks/graph_compile.py --size 64            # [64, 64], batch 64
+    python benchmarks/graph_compile.py --size 64 --variants inductor-cpp softupdate-step
     python benchmarks/graph_compile.py --size 256 --rounds 9
 """
 from __future__ import annotations
@@ -23,9 +26,10 @@ import time
 import torch
 from speed import Contender, make_batch
 
+import torchrl_pql._compat as compat
 from torchrl_pql.update import _OneGraph
 
-VARIANTS = ("torch.compile", "inductor", "inductor-cpp")
+VARIANTS = ("torch.compile", "inductor", "inductor-cpp", "softupdate-step")
 
 
 def compiler(variant: str):
@@ -34,7 +38,7 @@ def compiler(variant: str):
 
         if variant == "torch.compile":
             return torch.compile(traced, mode=self.mode)
-        return torch._inductor.compile(traced, example, options={"cpp_wrapper": variant == "inductor-cpp"})
+        return torch._inductor.compile(traced, example, options={"cpp_wrapper": variant != "inductor"})
     return compile_
 
 
@@ -47,10 +51,11 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     steps = args.steps or (20 if args.size == 64 else 4)
-    original, contenders = _OneGraph._compile, {}
+    original, soft_update, contenders = _OneGraph._compile, compat.soft_update, {}
     try:
         for variant in args.variants:
             _OneGraph._compile = compiler(variant)
+            compat.soft_update = (lambda updater: updater.step) if variant == "softupdate-step" else soft_update
             contender = Contender(variant, {"scope": "graph"}, (args.size, args.size), 28, 5, "cpu", True)
             batch = make_batch(args.size, 28, 5, "cpu")
             start = time.perf_counter()
@@ -59,7 +64,7 @@ def main() -> None:
             print(f"{variant}: compiled and warm in {time.perf_counter() - start:.1f} s", flush=True)
             contenders[variant] = (contender, batch)
     finally:
-        _OneGraph._compile = original
+        _OneGraph._compile, compat.soft_update = original, soft_update
     speeds = {variant: [] for variant in contenders}
     for _ in range(args.rounds):
         for variant, (contender, batch) in contenders.items():

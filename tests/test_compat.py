@@ -223,3 +223,31 @@ def test_a_trace_seen_as_compiled_leaves_no_fake_tensor_in_tensordicts_lock_cach
     loss, optimizer, target = build(hidden=(16, 16))
     with pytest.raises(RuntimeError, match="Mixing fake modes"):  # unflagged, the second trace meets the first one's
         _trace_two_signatures(make_update(loss, optimizer, target, scope="graph")._function)
+
+
+def test_soft_update_is_softupdates_step_bit_for_bit_and_leaves_other_updaters_alone():
+    from test_update import build
+    from torchrl.objectives import HardUpdate, SoftUpdate
+
+    from torchrl_pql._compat import soft_update
+
+    runs = []
+    for fast in (False, True):
+        loss, _, updater = build(hidden=(16, 16))
+        step = soft_update(updater) if fast else updater.step
+        for i in range(3):
+            with torch.no_grad():
+                for p in loss.parameters():  # the sources move, as an optimizer step moves them
+                    p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(i)))
+            step()
+        runs.append({k: v.clone() for k, v in loss.state_dict().items() if "target_" in k})
+    assert runs[0] and all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
+    assert any(not torch.equal(v, build(hidden=(16, 16))[0].state_dict()[k]) for k, v in runs[1].items())  # it moved
+
+    class Halfway(SoftUpdate):
+        def _step(self, source, target):
+            target.data.lerp_(source.data, 0.5)
+
+    loss, _, _ = build(hidden=(16, 16))
+    for other in (Halfway(loss, tau=0.005), HardUpdate(loss, value_network_update_interval=10)):
+        assert soft_update(other) == other.step

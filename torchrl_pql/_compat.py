@@ -198,3 +198,40 @@ def traced_as_compiled():
     """
     with torch.compiler._compile_session_context():
         yield
+
+
+def soft_update(updater) -> Callable[[], None]:
+    """``updater.step`` for torchrl's ``SoftUpdate``, as the one ``torch._foreach_lerp_`` it runs, over lists made once.
+
+    ``SoftUpdate.step`` builds, each step, tensordicts of its sources' and targets' ``.data`` (tensordict's apply and
+    lock propagation) before that one foreach lerp: 230-350 us a step for PQL's ``[64, 64]`` networks on a 2-core AMD
+    EPYC, a tenth of ``make_update(scope="graph")``'s step. The lists alias the parameters' storage, so the optimizer's
+    and ``load_state_dict``'s in-place writes show through, and the weight is read each step: the same kernel on the same
+    tensors with the same weight, so bit for bit ``SoftUpdate.step``. Any other updater (a subclass, ``HardUpdate``), one
+    whose targets are still lazy, or one ``SoftUpdate.step`` would refuse keeps its own ``step``. Waits for torchrl to
+    keep its lists between steps.
+    """
+    from torchrl.objectives import SoftUpdate
+
+    if type(updater) is not SoftUpdate or not updater.initialized:
+        return updater.step
+    for name in updater._target_names:  # as step() does: the loss fills a lazy module's targets on this access
+        if getattr(getattr(updater.loss_module, name), "uninitialized_keys", None):
+            return updater.step  # still lazy: its targets' tensors are yet to be made
+    sources, targets = [], []
+    for key, source in updater._sources.items():
+        target = updater._targets.get(f"target_{key}")
+        if target.requires_grad:
+            return updater.step  # it raises "the target parameter is part of a graph"
+        if isinstance(source, torch.Tensor):
+            sources.append(source.data)
+            targets.append(target.data)
+            continue
+        for leaf in target.keys(True, True):  # paired by key, as tensordict's lerp_ pairs them
+            sources.append(source.get(leaf).data)
+            targets.append(target.get(leaf).data)
+
+    def step() -> None:
+        torch._foreach_lerp_(targets, sources, 1 - updater.eps)
+
+    return step

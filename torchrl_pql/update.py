@@ -188,6 +188,7 @@ class _OneGraph:
         self.others = [params.get(k).detach() for k in self.other_keys]
         self.skeleton = params.detach().empty(recurse=True)  # the structure (nested batch sizes) without the tensors
         self.graphs: dict = {}
+        self.target_step = None  # target_updater.step, or SoftUpdate's step without its per-step tensordicts
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         from tensordict import TensorDict
@@ -212,7 +213,11 @@ class _OneGraph:
             u.optimizer.found_inf.copy_(bad.float())
         if u.fused or not bad:
             u.optimizer.step()
-        u.target_updater.step()
+        if self.target_step is None:  # made at the first step: the updater may be initialized after make_update
+            from torchrl_pql._compat import soft_update
+
+            self.target_step = soft_update(u.target_updater)
+        self.target_step()
         for key, value in zip(written, new):
             batch.set(key, value)
         out = TensorDict(dict(zip(out_keys, outs)), batch_size=out_batch_size, device=out_device)
