@@ -171,6 +171,7 @@ class _OneGraph:
     compiled by inductor (``torch._inductor.compile``; see :meth:`_compile`).
     Every trainable parameter receives a gradient (zeros where the loss does not reach it, where the other scopes
     leave ``.grad`` as None). Keys the loss writes into the batch (``td_error``) are written into the caller's batch.
+    A torchrl ``SoftUpdate`` runs as the one foreach lerp its ``step()`` runs (``_compat.soft_update``).
     """
 
     def __init__(self, update: Update, mode: str) -> None:
