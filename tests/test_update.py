@@ -261,6 +261,21 @@ def test_one_graph_scope_traces_a_batch_laid_out_otherwise_anew(monkeypatch):
         torch.testing.assert_close(outs[1][key], outs[0][key], msg=key)
 
 
+def test_one_graph_scope_passes_the_mode_to_inductor_and_obeys_torchs_compile_switch(monkeypatch):
+    import torch._inductor
+
+    calls = []
+    monkeypatch.setattr(torch._inductor, "compile", lambda gm, example, options=None: calls.append(options) or gm)
+    for mode in (None, "max-autotune-no-cudagraphs"):
+        loss, optimizer, target = build(hidden=(16, 16))
+        make_update(loss, optimizer, target, compile=True, mode=mode, scope="graph")(make_batch())
+    assert calls == [{"cpp_wrapper": True}, {**torch._inductor.list_mode_options("max-autotune-no-cudagraphs"), "cpp_wrapper": True}]
+    monkeypatch.setattr(torch._dynamo.config, "disable", True)  # what TORCH_COMPILE_DISABLE=1 sets
+    loss, optimizer, target = build(hidden=(16, 16))
+    out = make_update(loss, optimizer, target, compile=True, scope="graph")(make_batch())
+    assert len(calls) == 2 and torch.isfinite(out["loss_flow"])  # traced and run, not compiled
+
+
 class _BranchingLoss(PQLLoss):
     def forward(self, tensordict):
         if tensordict["next", "reward"].sum() > 0:  # a host read: the graph would hold one branch

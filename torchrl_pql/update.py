@@ -278,10 +278,13 @@ class _OneGraph:
     def _compile(self, traced, example: list):
         """Inductor compiles the traced graph directly: no dynamo frame or guard set per call (``__call__``'s signature
         is the guard). On a CPU with its C++ wrapper, which calls the kernels and GEMMs from C++, not Python: 1.2-1.3x
-        the steps/s at ``[64, 64]`` (``benchmarks/ops.py``)."""
+        the steps/s at ``[64, 64]`` (``benchmarks/graph_compile.py``). With torch's compiling turned off
+        (``TORCH_COMPILE_DISABLE=1``, which torch.compile obeys) the traced graph runs as it is, eagerly."""
         import torch._inductor
 
-        options = {**torch._inductor.list_mode_options(self.mode),
+        if torch._dynamo.config.disable:
+            return traced
+        options = {**torch._inductor.list_mode_options(self.mode or "default"),  # None: torch.compile's default
                    **({"cpp_wrapper": True} if self.update.step.device.type == "cpu" else {})}
         try:
             return torch._inductor.compile(traced, example, options=options)
