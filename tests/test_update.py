@@ -270,9 +270,9 @@ def test_one_graph_scope_passes_the_mode_to_inductor_and_obeys_torchs_compile_sw
         loss, optimizer, target = build(hidden=(16, 16))
         make_update(loss, optimizer, target, compile=True, mode=mode, scope="graph")(make_batch())
     assert calls == [{"cpp_wrapper": True}, {**torch._inductor.list_mode_options("max-autotune-no-cudagraphs"), "cpp_wrapper": True}]
-    monkeypatch.setattr(torch._dynamo.config, "disable", True)  # what TORCH_COMPILE_DISABLE=1 sets
     loss, optimizer, target = build(hidden=(16, 16))
-    out = make_update(loss, optimizer, target, compile=True, scope="graph")(make_batch())
+    with torch._dynamo.config.patch(disable=True):  # what TORCH_COMPILE_DISABLE=1 sets
+        out = make_update(loss, optimizer, target, compile=True, scope="graph")(make_batch())
     assert len(calls) == 2 and torch.isfinite(out["loss_flow"])  # traced and run, not compiled
 
 

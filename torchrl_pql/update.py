@@ -280,6 +280,7 @@ class _OneGraph:
         is the guard). On a CPU with its C++ wrapper, which calls the kernels and GEMMs from C++, not Python: 1.2-1.3x
         the steps/s at ``[64, 64]`` (``benchmarks/graph_compile.py``). With torch's compiling turned off
         (``TORCH_COMPILE_DISABLE=1``, which torch.compile obeys) the traced graph runs as it is, eagerly."""
+        import torch._dynamo
         import torch._inductor
 
         if torch._dynamo.config.disable:
