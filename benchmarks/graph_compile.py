@@ -5,31 +5,37 @@ each way by replacing ``_OneGraph._compile``:
 
 - ``torch.compile``: dynamo re-traces the graph module, a frame and a guard set per call (the first release of the scope);
 - ``inductor``: ``torch._inductor.compile`` on the traced graph, its Python wrapper;
-- ``inductor-cpp``: the same with inductor's C++ wrapper, which calls the kernels and GEMMs from C++ (what the scope
-  does on a CPU);
+- ``inductor-cpp``: the same with inductor's C++ wrapper, which calls the kernels and GEMMs from C++, and a reused
+  ``erf`` stored once (``_compat.erf_realized_on_reuse``): what the scope does on a CPU;
+- ``erf-recomputed``: ``inductor-cpp`` with inductor's own choice, the exact GELU's ``erf`` recomputed in each kernel
+  that reads it;
 - ``softupdate-step``: ``inductor-cpp`` with the target update as ``SoftUpdate.step`` itself, instead of the one foreach
   lerp it runs over lists made once (``_compat.soft_update``, what the scope does).
 
 PQL's default loss at obs/act 28/5, fused Adam, ``SoftUpdate``; one thread, the variants' rounds alternating in one
-process, medians of the per-round ratios to the first variant.
+process, medians of the per-round ratios to the first variant. Inductor's FX graph cache is off here: it does not see
+the ``erf`` patch, and would hand one variant the other's code.
 
     python benchmarks/graph_compile.py --size 64            # [64, 64], batch 64
     python benchmarks/graph_compile.py --size 64 --variants inductor-cpp softupdate-step
+    python benchmarks/graph_compile.py --size 256 --variants inductor-cpp erf-recomputed --rounds 15
     python benchmarks/graph_compile.py --size 256 --rounds 9
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import statistics
 import time
 
 import torch
+import torch._inductor.config
 from speed import Contender, make_batch
 
 import torchrl_pql._compat as compat
 from torchrl_pql.update import _OneGraph
 
-VARIANTS = ("torch.compile", "inductor", "inductor-cpp", "softupdate-step")
+VARIANTS = ("torch.compile", "inductor", "inductor-cpp", "erf-recomputed", "softupdate-step")
 
 
 def compiler(variant: str):
@@ -38,7 +44,8 @@ def compiler(variant: str):
 
         if variant == "torch.compile":
             return torch.compile(traced, mode=self.mode)
-        return torch._inductor.compile(traced, example, options={"cpp_wrapper": variant != "inductor"})
+        with contextlib.nullcontext() if variant == "erf-recomputed" else compat.erf_realized_on_reuse():
+            return torch._inductor.compile(traced, example, options={"cpp_wrapper": variant != "inductor"})
     return compile_
 
 
@@ -50,6 +57,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="per round (default 20 at 64, 4 at 256)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    torch._inductor.config.fx_graph_cache = False
     steps = args.steps or (20 if args.size == 64 else 4)
     original, soft_update, contenders = _OneGraph._compile, compat.soft_update, {}
     try:

@@ -251,3 +251,25 @@ def test_soft_update_is_softupdates_step_bit_for_bit_and_leaves_other_updaters_a
     loss, _, _ = build(hidden=(16, 16))
     for other in (Halfway(loss, tau=0.005), HardUpdate(loss, value_network_update_interval=10)):
         assert soft_update(other) == other.step
+
+
+def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open():
+    from torch._inductor import config
+    from torch._inductor.utils import run_and_get_code
+
+    from torchrl_pql._compat import erf_realized_on_reuse
+
+    def block(x):  # the critic's GELU + LayerNorm: the GELU's output is read by the mean, the variance and the norm
+        return torch.nn.functional.layer_norm(torch.nn.functional.gelu(x), (64,))
+
+    x = torch.randn(32, 64)
+    erfs, outs = [], []
+    for context in (contextlib.nullcontext, erf_realized_on_reuse):
+        torch._dynamo.reset()
+        with config.patch(fx_graph_cache=False), context():  # the cache does not see the patch
+            out, code = run_and_get_code(torch.compile(block), x)
+        torch.testing.assert_close(out, block(x))
+        erfs.append("".join(code).count("erf("))
+        outs.append(out)
+    assert erfs[1] == 1 < erfs[0], erfs  # recomputed per consumer upstream; stored, computed once
+    assert torch.equal(outs[0], outs[1])  # here the same float32 arithmetic, stored and read

@@ -11,11 +11,14 @@ for, and has a test in ``tests/test_compat.py`` that fails when the patch stops 
 - :func:`headless_mujoco_gl`: MuJoCo picks its OpenGL backend once, when first imported;
 - :func:`submitit_requeue_signal`: submitit says nowhere public which signal requeues a job;
 - :func:`set_offline_fraction`: torchrl's offline/online buffer has no setter for its offline share;
-- :func:`traced_as_compiled`: a ``make_fx`` trace is not flagged as compiling, so tensordict caches reads in it.
+- :func:`traced_as_compiled`: a ``make_fx`` trace is not flagged as compiling, so tensordict caches reads in it;
+- :func:`erf_realized_on_reuse`: inductor recomputes ``erf`` (the exact GELU's) in every consumer on a CPU;
+- :func:`soft_update`: torchrl's ``SoftUpdate.step`` rebuilds its tensordicts each step.
 """
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib
 import os
 import types
@@ -198,6 +201,56 @@ def traced_as_compiled():
     """
     with torch.compiler._compile_session_context():
         yield
+
+
+@contextlib.contextmanager
+def erf_realized_on_reuse():
+    """Inductor, while this is open, stores a CPU value computed with ``erf`` that more than one kernel reads, instead of
+    recomputing it in each.
+
+    Inductor decides per value whether to store it or to recompute it inside each consumer. On a CPU it stores a reused
+    value whose computation calls ``exp``, ``log``, ``tanh`` or ``sigmoid`` (``StorageBox.should_realize_on_reuse``'s
+    "heavy ops"), but not ``erf``: the exact GELU's output, which a LayerNorm reads three times (its mean, its
+    variance, its normalization) and its backward again, is recomputed, ``erf`` and all, in each. A GELU + LayerNorm
+    block on ``(2, 256, 256)`` ran 2x slower compiled than eagerly for it, and PQL's ``[256, 256]`` update spent 13.5 ms
+    a step in inductor's kernels where XLA spends 7.9 (``benchmarks/README.md``, "erf"). Storing it takes
+    ``make_update(scope="graph")`` to 1.10-1.15x the steps/s (``python benchmarks/graph_compile.py --variants
+    inductor-cpp erf-recomputed``). The mathematics is the same; the kernels split differently, so float32 rounding can
+    differ (at most 8e-8 in any parameter after 5 steps at ``[64, 64]``).
+
+    Applied only where the heuristic is there and does not already name ``erf``. Inductor's FX graph cache does not see
+    it: a graph compiled without it loads from the cache as it was compiled. Waits for ``erf`` in inductor's CPU heavy
+    ops.
+    """
+    from torch._inductor import ir
+
+    original = getattr(ir.StorageBox, "should_realize_on_reuse", None)
+    if original is None or not hasattr(ir, "is_cpu") or _names_erf(original):
+        yield
+        return
+
+    def should_realize_on_reuse(self, users, *args, **kwargs):
+        data = self.data
+        if (users > 1 and isinstance(data, (ir.Pointwise, ir.Reduction)) and ir.is_cpu(data)
+                and "erf" in data.inner_fn_opcount().used_ops):
+            return True
+        return original(self, users, *args, **kwargs)
+
+    ir.StorageBox.should_realize_on_reuse = should_realize_on_reuse
+    try:
+        yield
+    finally:
+        ir.StorageBox.should_realize_on_reuse = original
+
+
+@functools.cache
+def _names_erf(heuristic) -> bool:
+    import inspect
+
+    try:
+        return '"erf"' in inspect.getsource(heuristic)
+    except (OSError, TypeError):  # no source to read: patch, as the heuristic's behaviour is unknown
+        return False
 
 
 def soft_update(updater) -> Callable[[], None]:
