@@ -253,7 +253,7 @@ def test_soft_update_is_softupdates_step_bit_for_bit_and_leaves_other_updaters_a
         assert soft_update(other) == other.step
 
 
-def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open():
+def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open(tmp_path, monkeypatch):
     from torch._inductor import config
     from torch._inductor.utils import run_and_get_code
 
@@ -262,14 +262,15 @@ def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open()
     def block(x):  # the critic's GELU + LayerNorm: the GELU's output is read by the mean, the variance and the norm
         return torch.nn.functional.layer_norm(torch.nn.functional.gelu(x), (64,))
 
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))  # an empty cache, on: the patch must miss it
     x = torch.randn(32, 64)
     erfs, outs = [], []
     for context in (contextlib.nullcontext, erf_realized_on_reuse):
         torch._dynamo.reset()
-        with config.patch(fx_graph_cache=False), context():  # the cache does not see the patch
+        with config.patch(fx_graph_cache=True), context():
             out, code = run_and_get_code(torch.compile(block), x)
         torch.testing.assert_close(out, block(x))
         erfs.append("".join(code).count("erf("))
         outs.append(out)
-    assert erfs[1] == 1 < erfs[0], erfs  # recomputed per consumer upstream; stored, computed once
+    assert erfs[1] == 1 < erfs[0], erfs  # recomputed per consumer upstream; stored, computed once, not the cached code
     assert torch.equal(outs[0], outs[1])  # here the same float32 arithmetic, stored and read

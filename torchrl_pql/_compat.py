@@ -218,9 +218,9 @@ def erf_realized_on_reuse():
     inductor-cpp erf-recomputed``). The mathematics is the same; the kernels split differently, so float32 rounding can
     differ (at most 8e-8 in any parameter after 5 steps at ``[64, 64]``).
 
-    Applied only where the heuristic is there and does not already name ``erf``. Inductor's FX graph cache does not see
-    it: a graph compiled without it loads from the cache as it was compiled. Waits for ``erf`` in inductor's CPU heavy
-    ops.
+    Applied only where the heuristic is there and does not already name ``erf``. While it is, ``torch.compiler.config``'s
+    ``cache_key_tag`` (torch's tag for keys of code a cache cannot see) carries its name, so a graph compiled without it
+    is not loaded from inductor's caches in its place. Waits for ``erf`` in inductor's CPU heavy ops.
     """
     from torch._inductor import ir
 
@@ -236,9 +236,11 @@ def erf_realized_on_reuse():
             return True
         return original(self, users, *args, **kwargs)
 
+    tag = "+".join(filter(None, (torch.compiler.config.cache_key_tag, "torchrl_pql.erf_realized_on_reuse")))
     ir.StorageBox.should_realize_on_reuse = should_realize_on_reuse
     try:
-        yield
+        with torch.compiler.config.patch(cache_key_tag=tag):
+            yield
     finally:
         ir.StorageBox.should_realize_on_reuse = original
 
