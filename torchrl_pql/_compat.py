@@ -212,11 +212,12 @@ def erf_realized_on_reuse():
     value whose computation calls ``exp``, ``log``, ``tanh`` or ``sigmoid`` (``StorageBox.should_realize_on_reuse``'s
     "heavy ops"), but not ``erf``: the exact GELU's output, which a LayerNorm reads three times (its mean, its
     variance, its normalization) and its backward again, is recomputed, ``erf`` and all, in each. A GELU + LayerNorm
-    block on ``(2, 256, 256)`` ran 2x slower compiled than eagerly for it, and PQL's ``[256, 256]`` update spent 13.5 ms
-    a step in inductor's kernels where XLA spends 7.9 (``benchmarks/README.md``, "erf"). Storing it takes
-    ``make_update(scope="graph")`` to 1.10-1.15x the steps/s (``python benchmarks/graph_compile.py --variants
-    inductor-cpp erf-recomputed``). The mathematics is the same; the kernels split differently, so float32 rounding can
-    differ (at most 8e-8 in any parameter after 5 steps at ``[64, 64]``).
+    block on ``(2, 256, 256)`` ran 2x slower compiled than eagerly for it, and ``FQLLoss``'s ``[256, 256]`` update
+    through ``make_update(scope="graph")`` spent 13.5 ms a step in inductor's kernels where XLA spends 7.9
+    (``benchmarks/README.md``, "A reused erf stored once"). Storing it takes the scope to 1.12x the steps/s at
+    ``[64, 64]`` and ``[256, 256]`` (``python benchmarks/graph_compile.py --variants inductor-cpp erf-recomputed``).
+    The mathematics is the same; the kernels split differently, so float32 rounding can differ (at most 8e-8 in any
+    parameter after 5 steps at ``[64, 64]``).
 
     Applied only where the heuristic is there and does not already name ``erf``. While it is, ``torch.compiler.config``'s
     ``cache_key_tag`` (torch's tag for keys of code a cache cannot see) carries its name, so a graph compiled without it
