@@ -226,7 +226,8 @@ def erf_realized_on_reuse():
     from torch._inductor import ir
 
     original = getattr(ir.StorageBox, "should_realize_on_reuse", None)
-    if original is None or not hasattr(ir, "is_cpu") or _names_erf(original):
+    if (original is None or not hasattr(ir, "is_cpu") or _names_erf(original)
+            or not hasattr(torch.compiler.config, "cache_key_tag")):  # untagged, the caches would mix the two codes
         yield
         return
 

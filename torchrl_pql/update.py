@@ -317,7 +317,7 @@ def make_update(loss, optimizer: torch.optim.Optimizer, target_updater, *, compi
             loss forward alone (AOT compiles its backward), the rest eager; ``"graph"``: the loss, its gradient
             (``torch.func``) and the finite checks as one graph, traced once per batch signature, the optimizer and
             target steps eager after it (compiled by inductor, with its C++ wrapper on a CPU; fewer calls per step:
-            2.0-2.2x ``"update"``'s steps/s at ``[64, 64]`` on a CPU, 1.1-1.25x at ``[256, 256]``;
+            2.1-2.3x ``"update"``'s steps/s at ``[64, 64]`` on a CPU, 1.15-1.3x at ``[256, 256]``;
             ``benchmarks/speed.py --grid scope`` times the three; measured on CPUs only).
             ``cudagraphs=True`` captures the whole function on a GPU. Defaults to ``"update"``.
         cudagraphs (bool): wrap it in tensordict's ``CudaGraphModule`` (CUDA only; build the optimizer with
