@@ -49,7 +49,7 @@ def timed(fn, *args, calls=100) -> float:
 
 def main() -> None:
     torch.set_num_threads(1)
-    torch._inductor.config.fx_graph_cache = False  # it does not see the patch
+    torch._inductor.config.fx_graph_cache = False  # each compile cold
     torch.manual_seed(0)
     h, g = torch.randn(E, B, H), torch.randn(E, B, H)
     w, b = torch.ones(E, 1, H), torch.zeros(E, 1, H)

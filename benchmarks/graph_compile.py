@@ -4,7 +4,8 @@ The same traced graph (the loss, its ``torch.func`` gradient, the norm and the f
 each way by replacing ``_OneGraph._compile``:
 
 - ``torch.compile``: dynamo re-traces the graph module, a frame and a guard set per call (the first release of the scope);
-- ``inductor``: ``torch._inductor.compile`` on the traced graph, its Python wrapper;
+- ``inductor``: ``torch._inductor.compile`` on the traced graph, its Python wrapper (a reused ``erf`` stored once,
+  as below);
 - ``inductor-cpp``: the same with inductor's C++ wrapper, which calls the kernels and GEMMs from C++, and a reused
   ``erf`` stored once (``_compat.erf_realized_on_reuse``): what the scope does on a CPU;
 - ``erf-recomputed``: ``inductor-cpp`` with inductor's own choice, the exact GELU's ``erf`` recomputed in each kernel
@@ -13,8 +14,8 @@ each way by replacing ``_OneGraph._compile``:
   lerp it runs over lists made once (``_compat.soft_update``, what the scope does).
 
 PQL's default loss at obs/act 28/5, fused Adam, ``SoftUpdate``; one thread, the variants' rounds alternating in one
-process, medians of the per-round ratios to the first variant. Inductor's FX graph cache is off here: it does not see
-the ``erf`` patch, and would hand one variant the other's code.
+process, medians of the per-round ratios to the first variant. Inductor's FX graph cache is off here, so that every
+variant compiles cold.
 
     python benchmarks/graph_compile.py --size 64            # [64, 64], batch 64
     python benchmarks/graph_compile.py --size 64 --variants inductor-cpp softupdate-step

@@ -254,6 +254,7 @@ def test_soft_update_is_softupdates_step_bit_for_bit_and_leaves_other_updaters_a
 
 
 def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open(tmp_path, monkeypatch):
+    from torch._dynamo.utils import counters
     from torch._inductor import config
     from torch._inductor.utils import run_and_get_code
 
@@ -267,8 +268,10 @@ def test_inductor_stores_a_reused_erf_once_while_erf_realized_on_reuse_is_open(t
     erfs, outs = [], []
     for context in (contextlib.nullcontext, erf_realized_on_reuse):
         torch._dynamo.reset()
+        misses = counters["inductor"]["fxgraph_cache_miss"]
         with config.patch(fx_graph_cache=True), context():
             out, code = run_and_get_code(torch.compile(block), x)
+        assert counters["inductor"]["fxgraph_cache_miss"] > misses  # the cache was on, and missed: compiled anew
         torch.testing.assert_close(out, block(x))
         erfs.append("".join(code).count("erf("))
         outs.append(out)

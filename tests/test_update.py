@@ -264,12 +264,18 @@ def test_one_graph_scope_traces_a_batch_laid_out_otherwise_anew(monkeypatch):
 def test_one_graph_scope_passes_the_mode_to_inductor_and_obeys_torchs_compile_switch(monkeypatch):
     import torch._inductor
 
-    calls = []
-    monkeypatch.setattr(torch._inductor, "compile", lambda gm, example, options=None: calls.append(options) or gm)
+    calls, tags = [], []
+
+    def compile_(gm, example, options=None):
+        tags.append(torch.compiler.config.cache_key_tag)  # set while _compat.erf_realized_on_reuse is open
+        return calls.append(options) or gm
+
+    monkeypatch.setattr(torch._inductor, "compile", compile_)
     for mode in (None, "max-autotune-no-cudagraphs"):
         loss, optimizer, target = build(hidden=(16, 16))
         make_update(loss, optimizer, target, compile=True, mode=mode, scope="graph")(make_batch())
     assert calls == [{"cpp_wrapper": True}, {**torch._inductor.list_mode_options("max-autotune-no-cudagraphs"), "cpp_wrapper": True}]
+    assert tags == ["torchrl_pql.erf_realized_on_reuse"] * 2  # the CPU compile runs with the erf patch open
     loss, optimizer, target = build(hidden=(16, 16))
     with torch._dynamo.config.patch(disable=True):  # what TORCH_COMPILE_DISABLE=1 sets
         out = make_update(loss, optimizer, target, compile=True, scope="graph")(make_batch())

@@ -205,8 +205,8 @@ def traced_as_compiled():
 
 @contextlib.contextmanager
 def erf_realized_on_reuse():
-    """Inductor, while this is open, stores a CPU value computed with ``erf`` that more than one kernel reads, instead of
-    recomputing it in each.
+    """Inductor, while this is open, stores a reused CPU value computed with ``erf`` (read by more than one kernel, or
+    broadcast), instead of recomputing it in each.
 
     Inductor decides per value whether to store it or to recompute it inside each consumer. On a CPU it stores a reused
     value whose computation calls ``exp``, ``log``, ``tanh`` or ``sigmoid`` (``StorageBox.should_realize_on_reuse``'s
@@ -219,15 +219,18 @@ def erf_realized_on_reuse():
     The mathematics is the same; the kernels split differently, so float32 rounding can differ (at most 8e-8 in any
     parameter after 5 steps at ``[64, 64]``).
 
-    Applied only where the heuristic is there and does not already name ``erf``. While it is, ``torch.compiler.config``'s
-    ``cache_key_tag`` (torch's tag for keys of code a cache cannot see) carries its name, so a graph compiled without it
-    is not loaded from inductor's caches in its place. Waits for ``erf`` in inductor's CPU heavy ops.
+    Applied only where the heuristic is there and does not already name ``erf``, and where inductor lowers in this
+    process (``TORCHINDUCTOR_FX_COMPILE_MODE`` unset: a compile subprocess would not see the patch). While it is,
+    ``torch.compiler.config``'s ``cache_key_tag`` (torch's tag for keys of code a cache cannot see) carries its name, so
+    a graph compiled without it is not loaded from inductor's caches in its place. Waits for ``erf`` in inductor's CPU
+    heavy ops.
     """
     from torch._inductor import ir
 
     original = getattr(ir.StorageBox, "should_realize_on_reuse", None)
     if (original is None or not hasattr(ir, "is_cpu") or _names_erf(original)
-            or not hasattr(torch.compiler.config, "cache_key_tag")):  # untagged, the caches would mix the two codes
+            or not hasattr(torch.compiler.config, "cache_key_tag")  # untagged, the caches would mix the two codes
+            or not _lowers_in_process()):  # a compile subprocess would lower unpatched code under the tag
         yield
         return
 
@@ -245,6 +248,14 @@ def erf_realized_on_reuse():
             yield
     finally:
         ir.StorageBox.should_realize_on_reuse = original
+
+
+def _lowers_in_process() -> bool:
+    from torch._inductor import compile_fx
+
+    mode = getattr(compile_fx, "FxCompileMode", None)
+    return (mode is not None and getattr(compile_fx, "fx_compile_mode", None) is mode.NORMAL
+            and not getattr(compile_fx, "fx_compile_async", False))
 
 
 @functools.cache

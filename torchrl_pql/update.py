@@ -14,6 +14,8 @@ function for any torchrl loss, plus the guarantee that no NaN or infinity reache
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from tensordict import TensorDictBase
 
@@ -287,10 +289,11 @@ class _OneGraph:
 
         if torch._dynamo.config.disable:
             return traced
+        cpu = self.update.step.device.type == "cpu"
         options = {**torch._inductor.list_mode_options(self.mode or "default"),  # None: torch.compile's default
-                   **({"cpp_wrapper": True} if self.update.step.device.type == "cpu" else {})}
-        try:
-            with erf_realized_on_reuse():  # the exact GELU's erf stored once, not recomputed per kernel: 1.12x
+                   **({"cpp_wrapper": True} if cpu else {})}
+        try:  # the erf patch mends CPU code only (its cache tag would cost a GPU a cold compile); 1.12x the steps/s
+            with erf_realized_on_reuse() if cpu else contextlib.nullcontext():
                 return torch._inductor.compile(traced, example, options=options)
         except Exception as err:  # as torch.compile reports a backend's failure (no C++ compiler, say)
             raise torch._dynamo.exc.BackendCompilerFailed(torch._inductor.compile, err, None) from err
