@@ -4,7 +4,8 @@ FQL's critic block, ``LayerNorm(GELU(h))`` with the exact GELU, on ``(2, 256, 25
 width 256): its forward, and its forward with the backward of all three inputs (``torch.func.vjp``). Timed eagerly,
 compiled by inductor as it is (the GELU's output, read by the LayerNorm's mean, variance and normalization, is
 recomputed in each kernel, ``erf`` and all), compiled with ``torchrl_pql._compat.erf_realized_on_reuse`` open (stored
-once), and in JAX (jit; flax's LayerNorm, exact and tanh GELU). Also counts the ``erf`` calls in inductor's code.
+once), and in JAX (jit; flax's LayerNorm, exact and tanh GELU). Also counts the ``erf`` calls in inductor's code,
+and times the GELU alone, exact and tanh, compiled and in JAX.
 One thread, pinned to one core, XLA single-threaded, 7 rounds, medians:
 
     XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" taskset -c 0 python benchmarks/erf_reuse.py
@@ -54,6 +55,10 @@ def main() -> None:
     h, g = torch.randn(E, B, H), torch.randn(E, B, H)
     w, b = torch.ones(E, 1, H), torch.zeros(E, 1, H)
     rows = {"eager": (timed(block, h, w, b), timed(forward_backward, h, w, b, g), "-")}
+    gelus = {}  # the activation alone, compiled: exact and tanh
+    for approximate in ("none", "tanh"):
+        torch._dynamo.reset()
+        gelus[approximate] = timed(torch.compile(lambda x, a=approximate: torch.nn.functional.gelu(x, approximate=a)), h)
     for name, context in (("inductor", contextlib.nullcontext), ("inductor, erf stored (the patch)", erf_realized_on_reuse)):
         times, erfs = [], []
         for fn, args in ((block, (h, w, b)), (forward_backward, (h, w, b, g))):
@@ -78,6 +83,7 @@ def main() -> None:
 
         arrays = [jnp.asarray(t.numpy()) for t in (h, w, b, g)]
         for approximate in (False, True):
+            gelus[f"jax {approximate}"] = timed(jax.jit(lambda x, a=approximate: jax.nn.gelu(x, approximate=a)), arrays[0])
             forward = jax.jit(lambda h, w, b, a=approximate: jax_block(h, w, b, a))
             both = jax.jit(lambda h, w, b, g, a=approximate: jax.vjp(lambda *x: jax_block(*x, a), h, w, b)[1](g))
             rows[f"JAX jit, {'tanh' if approximate else 'exact'} GELU"] = (timed(forward, *arrays[:3]),
@@ -86,6 +92,8 @@ def main() -> None:
     print("| | forward | forward + backward | erf calls in the code (forward / both) |\n|---|---:|---:|---|")
     for name, (forward, both, erfs) in rows.items():
         print(f"| {name} | {forward:.0f} | {both:.0f} | {erfs} |")
+    print("\nGELU(h) alone, us per call: torch compiled, exact " + f"{gelus['none']:.0f}, tanh {gelus['tanh']:.0f}"
+          + (f"; JAX jit, exact {gelus['jax False']:.0f}, tanh {gelus['jax True']:.0f}" if "jax True" in gelus else ""))
 
 
 if __name__ == "__main__":
