@@ -12,6 +12,7 @@ checkpoint.
     python benchmarks/scores.py --profile study --variants pql fql no_pde uniform_time --seeds 0 1 2 3
     python benchmarks/scores.py --profile paper --cluster slurm --partition gpu --gpus-per-job 1 --device cuda
     python benchmarks/scores.py --profile study --collect   # only tabulate what has finished (of --variants, of --datasets if given)
+    python benchmarks/scores.py --profile long --collect --against fql   # and each method less FQL, paired by seed
 
 Writes ``benchmarks/results/scores-<profile>.{json,md,png}`` and ``-table.png``; runs live in
 the data directory (``<data-dir>/runs/scores-<profile>/``).
@@ -104,9 +105,14 @@ def main():
     parser.add_argument("--diagnose", action="store_true",
                         help="also diagnose each finished run whose checkpoints are here (per-run/<profile>-diagnostics/) "
                              "and write diagnostics-<profile>.md over every stored one")
+    parser.add_argument("--against", metavar="SPEC",
+                        help="also tabulate each method's final success less this one's, paired by seed, with the final "
+                             "episodes' binomial error and the seed spread (one of --variants)")
     parser.add_argument("--collect", action="store_true",
                         help="only tabulate: every finished run of the profile and the --variants (the ablation: ablation.py)")
     args = parser.parse_args()
+    if args.against is not None and args.against not in args.variants:
+        raise SystemExit(f"scores.py: --against {args.against} is not one of --variants ({' '.join(args.variants)})")
 
     data_dir = pathlib.Path(args.data_dir) if args.data_dir else default_data_dir()
     threads = threads_per_job(args.parallel) if args.cluster == "local" else args.cpus_per_job or 2
@@ -144,6 +150,9 @@ def main():
         diagnose_finished(sweep, runs, out / "per-run" / f"{args.profile}-diagnostics", out / f"diagnostics-{args.profile}.md",
                           data_dir=args.data_dir)
     result = study.aggregate(table)
+    if args.against is not None:
+        profile = PROFILES[args.profile]
+        result["paired"] = study.paired(table, args.against, FINAL_EPISODES[args.profile] or profile["eval.episodes"])
     labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]
     result["budget"] = {"profile": args.profile, **PROFILES[args.profile], "final_episodes": FINAL_EPISODES[args.profile]}

@@ -261,6 +261,29 @@ def test_aggregation_per_task_and_across_tasks(tmp_path):
     assert [p.name for p in paths] == ["table.json", "table.md", "table.png", "table-table.png"]
 
 
+def test_paired_differences_pair_by_seed_with_the_episodes_binomial_error(tmp_path):
+    """Each method less the reference over the seeds both finished; the error is the episodes' alone (the observed
+    rates' p (1 - p) / n, summed over the pairs, over the seeds squared), the spread the differences' std."""
+    sweep = Sweep(tmp_path)
+    runs = _write_results(sweep, {("t1", "pql"): [90.0, 80.0, 70.0], ("t1", "fql"): [80.0, 90.0], ("t2", "pql"): [100.0],
+                                  ("t2", "fql"): [96.0], ("t3", "pql"): [50.0]})
+    table = study.collect(sweep, runs)
+    pair = study.paired(table, "fql", episodes=50)
+    d = pair["tasks"]["ogbench-t1"]["pql"]
+    assert d["seeds"] == [0, 1] and d["differences"] == [10.0, -10.0] and d["mean"] == 0.0  # seed 2 has no FQL to pair
+    assert d["binomial_se"] == pytest.approx(100 * ((0.09 + 0.16 + 0.16 + 0.09) / 50) ** 0.5 / 2)
+    assert d["seed_std"] == pytest.approx(14.142, abs=1e-3)
+    assert pair["tasks"]["ogbench-t2"]["pql"]["seed_std"] is None  # one seed: no spread
+    assert "ogbench-t3" not in pair["tasks"]  # no FQL there
+    md = study.to_markdown({**study.aggregate(table, reps=100), "paired": pair})
+    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.0 | 14.1 | +10, -10 |" in md
+    assert "| ogbench-t2 | PQL | 1 | +4.0 ± 2.8 | – | +4 |" in md
+    with pytest.raises(ValueError, match="against='no_pde' has no finished run"):
+        study.paired(table, "no_pde", episodes=50)
+    with pytest.raises(ValueError, match="episodes=0"):
+        study.paired(table, "fql", episodes=0)
+
+
 def test_aggregation_uses_the_seeds_every_task_finished(tmp_path):
     sweep = Sweep(tmp_path)
     runs = _write_results(sweep, {("t1", "pql"): [10.0, 20.0, 30.0], ("t2", "pql"): [40.0]})

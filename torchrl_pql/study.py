@@ -3,7 +3,8 @@
 Per task and variant: the mean and std over seeds and every seed's value (the paper's Tables 3 and 6). Across tasks, from
 ``rliable``: the interquartile mean (IQM) with stratified-bootstrap 95% confidence intervals, performance profiles and
 IQM curves over training with their bands. Scores are success rates (or D4RL-normalised returns) in percent; rliable sees
-them as fractions. Only the tables' shapes are ours: rliable neither reads result files nor lays out the paper's table."""
+them as fractions. Only the tables' shapes are ours: rliable neither reads result files nor lays out the paper's table;
+nor does it pair two methods' seeds with their episodes' binomial error (:func:`paired`)."""
 from __future__ import annotations
 
 import contextlib
@@ -153,6 +154,38 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             "note": "IQM and mean across tasks over the seeds every task finished; 95% stratified-bootstrap CIs (rliable)"}
 
 
+def paired(table: dict, against: str, episodes: int) -> dict:
+    """Each method's final score less ``against``'s, per task, over the seeds both finished (paired by seed).
+
+    ``{task: {spec: {"seeds", "differences", "mean", "binomial_se", "seed_std"}}}`` in points. ``binomial_se`` is the
+    standard error of the mean difference from the evaluation episodes alone: each final score is a success rate
+    ``p`` over ``episodes`` episodes, of variance ``p (1 - p) / episodes`` (the observed rate's, so 0 at 0 or 100%);
+    ``seed_std`` is the differences' spread over seeds (None with one seed). Written here: rliable bootstraps one
+    method's scores, not a paired difference with its episodes' error."""
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"paired: episodes={episodes!r}: the final evaluation's episodes, an int >= 1")
+    if not any(against in rows for rows in table.values()):
+        raise ValueError(f"paired: against={against!r} has no finished run (methods: "
+                         f"{', '.join(dict.fromkeys(s for rows in table.values() for s in rows))})")
+    out: dict = {}
+    for task in sorted(table):
+        ref = table[task].get(against)
+        if ref is None:
+            continue
+        for spec, row in table[task].items():
+            seeds = sorted(set(row["seeds"]) & set(ref["seeds"]))
+            if spec == against or not seeds:
+                continue
+            pairs = [(row["final"][row["seeds"].index(s)], ref["final"][ref["seeds"].index(s)]) for s in seeds]
+            variance = sum(a / 100 * (1 - a / 100) + b / 100 * (1 - b / 100) for a, b in pairs) / episodes
+            differences = [a - b for a, b in pairs]
+            out.setdefault(task, {})[spec] = {
+                "seeds": seeds, "differences": differences, "mean": statistics.mean(differences),
+                "binomial_se": 100 * variance ** 0.5 / len(seeds),
+                "seed_std": statistics.stdev(differences) if len(seeds) > 1 else None}
+    return {"against": against, "episodes": episodes, "tasks": out}
+
+
 def to_markdown(result: dict, title: str = "Learning quality") -> str:
     """The paper's Table 3/6 form: tasks x methods, mean ± std over seeds, each seed's value, then the aggregates."""
     methods = result["methods"]
@@ -199,6 +232,17 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
             one = len(across[m]["seeds"]) == 1
             lines.append(f"| {method_name(m)}{' (1 seed)' if one else ''} | " + " | ".join(
                 f"{v:.0f}" if one else f"{v:.0f} [{lo:.0f}, {hi:.0f}]" for v, (lo, hi) in zip(c["iqm"], c["ci"])) + " |")
+    if result.get("paired"):
+        pair = result["paired"]
+        lines += ["", f"Paired by seed, each method less {method_name(pair['against'])}, final success (points): the mean "
+                  f"difference ± the binomial standard error of the {pair['episodes']} episodes alone, then the seed spread "
+                  "(std of the differences) and each seed's difference:", "",
+                  "| task | method | seeds | mean ± binomial SE | seed std | each seed |", "|---|---|---:|---:|---:|---|"]
+        for task, rows in pair["tasks"].items():
+            for spec, d in rows.items():
+                spread = "–" if d["seed_std"] is None else f"{d['seed_std']:.1f}"
+                lines.append(f"| {task} | {method_name(spec)} | {len(d['seeds'])} | {d['mean']:+.1f} ± {d['binomial_se']:.1f} | "
+                             f"{spread} | {', '.join(f'{v:+.0f}' for v in d['differences'])} |")
     return "\n".join(lines) + "\n"
 
 
