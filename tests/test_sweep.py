@@ -278,6 +278,9 @@ def test_paired_differences_pair_by_seed_with_the_episodes_binomial_error(tmp_pa
     md = study.to_markdown({**study.aggregate(table, reps=100), "paired": pair})
     assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.0 | 14.1 | +10, -10 |" in md
     assert "| ogbench-t2 | PQL | 1 | +4.0 ± 2.8 | – | +4 |" in md
+    returns = {"d4rl-hopper": {m: {"seeds": [0], "final": [v], "score": "normalized_score"} for m, v in (("pql", 60.0), ("fql", 50.0))}}
+    assert study.paired(returns, "fql", episodes=50)["tasks"]["d4rl-hopper"]["pql"]["binomial_se"] is None  # not a rate
+    assert table["ogbench-t1"]["pql"]["score"] == "success"
     with pytest.raises(ValueError, match="against='no_pde' has no finished run"):
         study.paired(table, "no_pde", episodes=50)
     with pytest.raises(ValueError, match="episodes=0"):

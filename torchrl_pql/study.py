@@ -53,6 +53,7 @@ def collect(sweep: Sweep, runs: list[Run]) -> dict:
         if result is None:
             continue
         row = table.setdefault(run.group, {}).setdefault(run.spec, {"seeds": [], "final": [], "curves": [], "steps_per_s": []})
+        row.setdefault("score", score_key(result["final"] or result["eval"][-1]))  # "success" or "normalized_score"
         row["seeds"].append(run.seed)
         row["final"].append(final_score(result))
         row["curves"].append(curve(result["eval"]))
@@ -159,8 +160,9 @@ def paired(table: dict, against: str, episodes: int) -> dict:
 
     ``{task: {spec: {"seeds", "differences", "mean", "binomial_se", "seed_std"}}}`` in points. ``binomial_se`` is the
     standard error of the mean difference from the evaluation episodes alone: each final score is a success rate
-    ``p`` over ``episodes`` episodes, of variance ``p (1 - p) / episodes`` (the observed rate's, so 0 at 0 or 100%);
-    ``seed_std`` is the differences' spread over seeds (None with one seed). Written here: rliable bootstraps one
+    ``p`` over ``episodes`` episodes, of variance ``p (1 - p) / episodes`` (the observed rate's, so 0 at 0 or 100%;
+    None where the score is a normalised return, not a rate); ``seed_std`` is the differences' spread over seeds (None
+    with one seed). Written here: rliable bootstraps one
     method's scores, not a paired difference with its episodes' error."""
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"paired: episodes={episodes!r}: the final evaluation's episodes, an int >= 1")
@@ -177,11 +179,12 @@ def paired(table: dict, against: str, episodes: int) -> dict:
             if spec == against or not seeds:
                 continue
             pairs = [(row["final"][row["seeds"].index(s)], ref["final"][ref["seeds"].index(s)]) for s in seeds]
+            rates = row.get("score", "success") == ref.get("score", "success") == "success"
             variance = sum(a / 100 * (1 - a / 100) + b / 100 * (1 - b / 100) for a, b in pairs) / episodes
             differences = [a - b for a, b in pairs]
             out.setdefault(task, {})[spec] = {
                 "seeds": seeds, "differences": differences, "mean": statistics.mean(differences),
-                "binomial_se": 100 * variance ** 0.5 / len(seeds),
+                "binomial_se": 100 * variance ** 0.5 / len(seeds) if rates else None,
                 "seed_std": statistics.stdev(differences) if len(seeds) > 1 else None}
     return {"against": against, "episodes": episodes, "tasks": out}
 
@@ -241,7 +244,8 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
         for task, rows in pair["tasks"].items():
             for spec, d in rows.items():
                 spread = "–" if d["seed_std"] is None else f"{d['seed_std']:.1f}"
-                lines.append(f"| {task} | {method_name(spec)} | {len(d['seeds'])} | {d['mean']:+.1f} ± {d['binomial_se']:.1f} | "
+                error = "(a return: no binomial SE)" if d["binomial_se"] is None else f"± {d['binomial_se']:.1f}"
+                lines.append(f"| {task} | {method_name(spec)} | {len(d['seeds'])} | {d['mean']:+.1f} {error} | "
                              f"{spread} | {', '.join(f'{v:+.0f}' for v in d['differences'])} |")
     return "\n".join(lines) + "\n"
 
