@@ -223,6 +223,23 @@ def test_sweep_command_local(cube, tmp_path, capsys):
     assert main(argv) == 0 and "2 runs: 2 finished, 0 submitted" in capsys.readouterr().out
 
 
+def test_sweep_command_names_a_bad_against_before_it_submits(cube, tmp_path, capsys):
+    base = ["sweep", cube, "--variants", "pql", "fql", "--seeds", "0", "--sweep-dir", str(tmp_path)]
+    assert main([*base, "--against", "no_pde"]) == 2
+    assert "--against no_pde: not one of --variants (pql fql)" in capsys.readouterr().err
+    assert main([*base, "--against", "fql", "--final-episodes", "0"]) == 2
+    assert "it needs --final-episodes > 0" in capsys.readouterr().err
+    assert not (tmp_path / "submitit").exists()  # nothing was submitted
+
+
+def test_sweep_command_collects_each_variant_less_another_paired_by_seed(tmp_path, capsys):
+    _write_results(Sweep(tmp_path), {("t1", "pql"): [90.0, 80.0], ("t1", "fql"): [80.0, 90.0]})
+    argv = ["sweep", "ogbench:t1", "--variants", "pql", "fql", "--seeds", "0", "1", "--collect", "--sweep-dir", str(tmp_path)]
+    assert main([*argv, "--against", "fql"]) == 0
+    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.0 | 14.1 | +10, -10 |" in capsys.readouterr().out  # 50 final episodes
+    assert json.loads((tmp_path / "summary.json").read_text())["paired"]["against"] == "fql"
+
+
 def _write_results(sweep, table):
     """Result files as train_run writes them, from {(task, spec): [final success per seed]}."""
     runs = []

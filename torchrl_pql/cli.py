@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--array-parallelism", type=int, default=64, help="slurm: array jobs running at once")
     sweep.add_argument("--no-wait", action="store_true", help="submit and return (run the same command later to aggregate)")
     sweep.add_argument("--collect", action="store_true", help="only aggregate the finished runs")
+    sweep.add_argument("--against", metavar="SPEC", help="also tabulate each variant's final success less this one's "
+                       "(one of --variants), paired by seed, with the final episodes' binomial error and the seed spread")
     sweep.add_argument("--data-dir", help="dataset cache (default: $TORCHRL_PQL_DATA or ~/.cache/torchrl_pql)")
 
     diagnose = commands.add_parser("diagnose", help="the flow's Jacobian norm over t, path straightness, noise sensitivity")
@@ -214,6 +216,10 @@ def cmd_sweep(args, overrides: list[str]) -> int:
     from torchrl_pql import study
     from torchrl_pql.sweep import Sweep, make_runs, parse_grid, submit, threads_per_job, wait
 
+    if args.against is not None and args.against not in args.variants:
+        raise CLIError(f"--against {args.against}: not one of --variants ({' '.join(args.variants)})")
+    if args.against is not None and not args.final_episodes:
+        raise CLIError("--against pairs the final evaluations' success rates: it needs --final-episodes > 0")
     data_dir = _data_dir(args.data_dir)
     base = list(overrides)
     if not any(o.startswith("trainer.threads=") for o in base) and args.cluster != "debug":
@@ -236,7 +242,10 @@ def cmd_sweep(args, overrides: list[str]) -> int:
         if args.no_wait:
             return 0
         wait(jobs)  # raises with the job's traceback if a run failed; a signal stops the local runs, each with a checkpoint
-    result = study.aggregate(study.collect(sweep, runs))
+    table = study.collect(sweep, runs)
+    result = study.aggregate(table)
+    if args.against is not None:
+        result["paired"] = study.paired(table, args.against, args.final_episodes)
     paths = study.write(result, sweep_dir / "summary")
     print(study.to_markdown(result))
     print("\n".join(str(p) for p in paths))
