@@ -152,7 +152,10 @@ def main():
     result = study.aggregate(table)
     if args.against is not None:
         profile = PROFILES[args.profile]
-        result["paired"] = study.paired(table, args.against, FINAL_EPISODES[args.profile] or profile["eval.episodes"])
+        try:
+            result["paired"] = study.paired(table, args.against, FINAL_EPISODES[args.profile] or profile["eval.episodes"])
+        except ValueError as err:  # --against has no finished run: named, and no table is rewritten without it
+            raise SystemExit(f"scores.py: {err}") from None
     labels = {dataset_label(d): d for d in datasets}
     argv = [a if a not in labels.values() else dataset_label(a) for a in sys.argv[1:]]
     result["budget"] = {"profile": args.profile, **PROFILES[args.profile], "final_episodes": FINAL_EPISODES[args.profile]}

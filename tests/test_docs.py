@@ -54,7 +54,7 @@ PUBLIC = {
     "torchrl_pql.trainer": ["train", "make_trainer", "PQLTrainer"],
     "torchrl_pql.video": ["record"],
     "torchrl_pql.sweep": ["Sweep", "make_runs", "submit", "wait"],
-    "torchrl_pql.study": ["collect", "aggregate", "write", "to_markdown"],
+    "torchrl_pql.study": ["collect", "aggregate", "paired", "write", "to_markdown"],
     "torchrl_pql.diagnostics": ["diagnose_run", "to_markdown", "plot"],
 }
 

@@ -236,7 +236,7 @@ def test_sweep_command_collects_each_variant_less_another_paired_by_seed(tmp_pat
     _write_results(Sweep(tmp_path), {("t1", "pql"): [90.0, 80.0], ("t1", "fql"): [80.0, 90.0]})
     argv = ["sweep", "ogbench:t1", "--variants", "pql", "fql", "--seeds", "0", "1", "--collect", "--sweep-dir", str(tmp_path)]
     assert main([*argv, "--against", "fql"]) == 0
-    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.0 | 14.1 | +10, -10 |" in capsys.readouterr().out  # 50 final episodes
+    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.1 | 14.1 | +10, -10 |" in capsys.readouterr().out  # 50 final episodes
     assert json.loads((tmp_path / "summary.json").read_text())["paired"]["against"] == "fql"
 
 
@@ -279,25 +279,34 @@ def test_aggregation_per_task_and_across_tasks(tmp_path):
 
 
 def test_paired_differences_pair_by_seed_with_the_episodes_binomial_error(tmp_path):
-    """Each method less the reference over the seeds both finished; the error is the episodes' alone (the observed
-    rates' p (1 - p) / n, summed over the pairs, over the seeds squared), the spread the differences' std."""
+    """Each method less the reference over the seeds both finished; the error is the episodes' alone (Agresti-Coull
+    rates' p (1 - p) / (n + 4), summed over the pairs, over the seeds squared), the spread the differences' std."""
     sweep = Sweep(tmp_path)
     runs = _write_results(sweep, {("t1", "pql"): [90.0, 80.0, 70.0], ("t1", "fql"): [80.0, 90.0], ("t2", "pql"): [100.0],
-                                  ("t2", "fql"): [96.0], ("t3", "pql"): [50.0]})
+                                  ("t2", "fql"): [100.0], ("t3", "pql"): [50.0]})
     table = study.collect(sweep, runs)
     pair = study.paired(table, "fql", episodes=50)
     d = pair["tasks"]["ogbench-t1"]["pql"]
     assert d["seeds"] == [0, 1] and d["differences"] == [10.0, -10.0] and d["mean"] == 0.0  # seed 2 has no FQL to pair
-    assert d["binomial_se"] == pytest.approx(100 * ((0.09 + 0.16 + 0.16 + 0.09) / 50) ** 0.5 / 2)
+
+    def var(successes):
+        p = (successes + 2) / 54
+        return p * (1 - p) / 54
+
+    assert d["binomial_se"] == pytest.approx(100 * (2 * var(45) + 2 * var(40)) ** 0.5 / 2)  # 5.1 points
     assert d["seed_std"] == pytest.approx(14.142, abs=1e-3)
-    assert pair["tasks"]["ogbench-t2"]["pql"]["seed_std"] is None  # one seed: no spread
+    same = pair["tasks"]["ogbench-t2"]["pql"]
+    assert same["seed_std"] is None and same["binomial_se"] == pytest.approx(100 * (2 * var(50)) ** 0.5)  # 100% is not certain
     assert "ogbench-t3" not in pair["tasks"]  # no FQL there
+    assert pair["unpaired"] == {"ogbench-t1": {"pql": [2]}, "ogbench-t3": {"pql": [0]}}
     md = study.to_markdown({**study.aggregate(table, reps=100), "paired": pair})
-    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.0 | 14.1 | +10, -10 |" in md
-    assert "| ogbench-t2 | PQL | 1 | +4.0 ± 2.8 | – | +4 |" in md
+    assert "| ogbench-t1 | PQL | 2 | +0.0 ± 5.1 | 14.1 | +10, -10 |" in md
+    assert "| ogbench-t2 | PQL | 1 | +0.0 ± 3.6 | – | +0 |" in md
+    assert "Not paired (one side has not finished): ogbench-t1 PQL seed 2; ogbench-t3 PQL seed 0." in md
     returns = {"d4rl-hopper": {m: {"seeds": [0], "final": [v], "score": "normalized_score"} for m, v in (("pql", 60.0), ("fql", 50.0))}}
     assert study.paired(returns, "fql", episodes=50)["tasks"]["d4rl-hopper"]["pql"]["binomial_se"] is None  # not a rate
     assert table["ogbench-t1"]["pql"]["score"] == "success"
+    assert study._signed(-1.9e-6, 0) == "+0" and study._signed(-1e-7, 1) == "+0.0"  # float32 noise is no "-0"
     with pytest.raises(ValueError, match="against='no_pde' has no finished run"):
         study.paired(table, "no_pde", episodes=50)
     with pytest.raises(ValueError, match="episodes=0"):

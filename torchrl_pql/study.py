@@ -158,35 +158,51 @@ def aggregate(table: dict, *, reps: int = 2000, seed: int = 0) -> dict:
 def paired(table: dict, against: str, episodes: int) -> dict:
     """Each method's final score less ``against``'s, per task, over the seeds both finished (paired by seed).
 
-    ``{task: {spec: {"seeds", "differences", "mean", "binomial_se", "seed_std"}}}`` in points. ``binomial_se`` is the
-    standard error of the mean difference from the evaluation episodes alone: each final score is a success rate
-    ``p`` over ``episodes`` episodes, of variance ``p (1 - p) / episodes`` (the observed rate's, so 0 at 0 or 100%;
-    None where the score is a normalised return, not a rate); ``seed_std`` is the differences' spread over seeds (None
-    with one seed). Written here: rliable bootstraps one
-    method's scores, not a paired difference with its episodes' error."""
+    ``{"against", "episodes", "tasks": {task: {spec: {"seeds", "differences", "mean", "binomial_se", "seed_std"}}},
+    "unpaired": {task: {spec: [seeds]}}}``, in points. ``binomial_se`` is the standard error of the mean difference
+    from the final evaluation's ``episodes`` alone, the two evaluations taken as independent: each success rate's
+    variance is ``p (1 - p) / (n + 4)`` at the Agresti-Coull rate ``p = (successes + 2) / (n + 4)``, so that 0 or 100%
+    is not read as certain. It says how well the episodes measured the trained policies, not how much a method
+    varies from seed to seed: that is ``seed_std``, the differences' spread (None with one seed). None where the
+    score is a normalised return, not a rate. ``unpaired``: the seeds of a method, or of ``against``, that the other
+    has not finished in that task (left out of the mean). Written here: rliable bootstraps one method's scores, not
+    a paired difference with its episodes' error."""
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"paired: episodes={episodes!r}: the final evaluation's episodes, an int >= 1")
     if not any(against in rows for rows in table.values()):
         raise ValueError(f"paired: against={against!r} has no finished run (methods: "
                          f"{', '.join(dict.fromkeys(s for rows in table.values() for s in rows))})")
+
+    def variance(score: float) -> float:
+        rate = (score / 100 * episodes + 2) / (episodes + 4)
+        return rate * (1 - rate) / (episodes + 4)
+
     out: dict = {}
+    unpaired: dict = {}
     for task in sorted(table):
         ref = table[task].get(against)
-        if ref is None:
-            continue
         for spec, row in table[task].items():
-            seeds = sorted(set(row["seeds"]) & set(ref["seeds"]))
-            if spec == against or not seeds:
+            if spec == against:
+                continue
+            theirs = set(ref["seeds"]) if ref is not None else set()
+            if lonely := sorted(set(row["seeds"]) ^ theirs):
+                unpaired.setdefault(task, {})[spec] = lonely
+            seeds = sorted(set(row["seeds"]) & theirs)
+            if not seeds:
                 continue
             pairs = [(row["final"][row["seeds"].index(s)], ref["final"][ref["seeds"].index(s)]) for s in seeds]
             rates = row.get("score", "success") == ref.get("score", "success") == "success"
-            variance = sum(a / 100 * (1 - a / 100) + b / 100 * (1 - b / 100) for a, b in pairs) / episodes
             differences = [a - b for a, b in pairs]
             out.setdefault(task, {})[spec] = {
                 "seeds": seeds, "differences": differences, "mean": statistics.mean(differences),
-                "binomial_se": 100 * variance ** 0.5 / len(seeds) if rates else None,
+                "binomial_se": 100 * sum(variance(a) + variance(b) for a, b in pairs) ** 0.5 / len(seeds) if rates else None,
                 "seed_std": statistics.stdev(differences) if len(seeds) > 1 else None}
-    return {"against": against, "episodes": episodes, "tasks": out}
+    return {"against": against, "episodes": episodes, "tasks": out, "unpaired": unpaired}
+
+
+def _signed(value: float, digits: int) -> str:
+    """``+1.0``, ``-2.0``; float noise around zero prints as ``+0``, not ``-0``."""
+    return f"{round(value, digits) or 0.0:+.{digits}f}"
 
 
 def to_markdown(result: dict, title: str = "Learning quality") -> str:
@@ -238,15 +254,19 @@ def to_markdown(result: dict, title: str = "Learning quality") -> str:
     if result.get("paired"):
         pair = result["paired"]
         lines += ["", f"Paired by seed, each method less {method_name(pair['against'])}, final success (points): the mean "
-                  f"difference ± the binomial standard error of the {pair['episodes']} episodes alone, then the seed spread "
-                  "(std of the differences) and each seed's difference:", "",
-                  "| task | method | seeds | mean ± binomial SE | seed std | each seed |", "|---|---|---:|---:|---:|---|"]
+                  f"difference ± its standard error from the {pair['episodes']} episodes alone (binomial, Agresti-Coull; "
+                  "not the seed-to-seed variance), then the differences' spread over seeds and each seed's difference:", "",
+                  "| task | method | seeds | mean ± episodes' SE | seed std | each seed |", "|---|---|---:|---:|---:|---|"]
         for task, rows in pair["tasks"].items():
             for spec, d in rows.items():
                 spread = "–" if d["seed_std"] is None else f"{d['seed_std']:.1f}"
                 error = "(a return: no binomial SE)" if d["binomial_se"] is None else f"± {d['binomial_se']:.1f}"
-                lines.append(f"| {task} | {method_name(spec)} | {len(d['seeds'])} | {d['mean']:+.1f} {error} | "
-                             f"{spread} | {', '.join(f'{v:+.0f}' for v in d['differences'])} |")
+                lines.append(f"| {task} | {method_name(spec)} | {len(d['seeds'])} | {_signed(d['mean'], 1)} {error} | "
+                             f"{spread} | {', '.join(_signed(v, 0) for v in d['differences'])} |")
+        lonely = [f"{task} {method_name(spec)} seed {', '.join(map(str, seeds))}"
+                  for task, rows in pair.get("unpaired", {}).items() for spec, seeds in rows.items()]
+        if lonely:
+            lines += ["", f"Not paired (one side has not finished): {'; '.join(lonely)}."]
     return "\n".join(lines) + "\n"
 
 
