@@ -603,3 +603,39 @@ def test_a_run_config_this_version_cannot_read_is_one_line_naming_the_file_and_k
         assert err.startswith(f"torchrl-pql: error: {run / 'config.json'}: ") and named in err and err.count("\n") == 1, err
     with pytest.raises(ValueError, match=named.replace("(", r"\(")):
         load_policy(run)
+
+
+def test_the_command_hides_inductor_s_c_shim_notice_and_nothing_else_of_its_log(caplog):
+    """The graph scope's compile tells, once per run, that the C++ wrapper calls the Beta sampler's
+    ``_sample_dirichlet`` through its proxy executor: not the user's to act on. Other inductor warnings still show."""
+    import logging
+
+    from torchrl_pql.cli import quiet_third_party
+
+    quiet_third_party()
+    quiet_third_party()  # twice: one filter
+    log = logging.getLogger("torch._inductor.ir")
+    assert len([f for f in log.filters if getattr(f, "__name__", "") == "_no_c_shim_notice"]) == 1
+    with caplog.at_level(logging.WARNING, logger="torch._inductor.ir"):
+        log.warning("aten._sample_dirichlet.default is missing a c-shim implementation, using proxy executor as fallback")
+        log.warning("another inductor warning")
+    assert [r.getMessage() for r in caplog.records] == ["another inductor warning"]
+
+
+def test_the_generator_s_workers_hide_glfw_s_missing_display_notice(monkeypatch):
+    import warnings
+
+    from torchrl_pql.data import generate
+
+    def make(env_name):
+        warnings.warn("(65550) b'X11: The DISPLAY environment variable is missing'", UserWarning)
+        warnings.warn("a warning of the environment's own", UserWarning)
+        return "env", "oracles"
+
+    monkeypatch.setattr(generate, "_make_env_and_oracles", make)
+    monkeypatch.setattr(generate, "_worker_env", None)  # put back after: _init_worker sets the worker's globals
+    monkeypatch.setattr(generate, "_worker_oracles", None)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        generate._init_worker("cube-single-play-v0")
+    assert [str(w.message) for w in seen] == ["a warning of the environment's own"]

@@ -291,13 +291,23 @@ def _split_overrides(parser, args, extra: list[str]) -> list[str]:
     return overrides
 
 
+def _no_c_shim_notice(record) -> bool:
+    return "missing a c-shim implementation" not in record.getMessage()
+
+
 def quiet_third_party() -> None:
     """The command's output is its own: no third-party notice a user cannot act on (GLFW's missing DISPLAY, nothing
     here draws to a window; gymnasium's float64-bounds casts of OGBench's spaces; torchrl's nested TransformedEnv
     unwrapping by its collector, its SACTrainer "experimental" notice for the pinned 0.15 API, and its INFO lines;
-    tensordict's note that ``lock_()`` in a compiled graph skips a check, at each compiled update's first call)."""
+    tensordict's note that ``lock_()`` in a compiled graph skips a check, at each compiled update's first call;
+    inductor's note, as the graph scope compiles, that its C++ wrapper calls ``_sample_dirichlet`` (the Beta time
+    sampler's draw) through its proxy executor, there being no C shim for it)."""
     import logging
     import warnings
+
+    inductor_ir = logging.getLogger("torch._inductor.ir")
+    if _no_c_shim_notice not in inductor_ir.filters:
+        inductor_ir.addFilter(_no_c_shim_notice)
 
     warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
     warnings.filterwarnings("ignore", message=".*Box (low|high)'s precision lowered by casting to float32")

@@ -69,6 +69,11 @@ def _make_env_and_oracles(env_name: str):
 
 
 def _init_worker(env_name: str) -> None:
+    import warnings
+
+    # this process is the generator's own and draws nothing to a window: GLFW's notice of a missing DISPLAY, which
+    # the CLI hides in its own process (cli.quiet_third_party), is not the user's to act on here either
+    warnings.filterwarnings("ignore", message=".*DISPLAY environment variable is missing")
     global _worker_env, _worker_oracles
     _worker_env, _worker_oracles = _make_env_and_oracles(env_name)
 
