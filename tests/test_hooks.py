@@ -43,7 +43,7 @@ def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_ru
 
     trainer = make_trainer(config(tmp_path / "ours", steps=7, logger="csv"), data)
     ours = CountingEvaluator()
-    StepEvaluatorHook(ours, every_steps=2, last_step=7, synchronous=True, dataset=data,
+    StepEvaluatorHook(lambda: ours, every_steps=2, last_step=7, synchronous=True, dataset=data,
                       history=trainer.train_log.history, log=lambda m: None).register(trainer)
     trainer.train()
     assert ours.steps == [2, 4, 6, 7]
@@ -115,7 +115,7 @@ def test_a_resume_evaluates_on_the_interval_it_is_given(tmp_path):
     def run(steps, every, resume):
         trainer = make_trainer(config(tmp_path, steps=steps), data)
         evaluator = CountingEvaluator()
-        StepEvaluatorHook(evaluator, every_steps=every, last_step=steps, synchronous=True, dataset=data,
+        StepEvaluatorHook(lambda: evaluator, every_steps=every, last_step=steps, synchronous=True, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
             assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
@@ -137,7 +137,7 @@ def test_a_resume_at_the_last_step_does_not_evaluate_that_step_again(tmp_path):
     def run(resume):
         trainer = make_trainer(config(tmp_path, steps=6), data)
         evaluator = CountingEvaluator()
-        StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=True, dataset=data,
+        StepEvaluatorHook(lambda: evaluator, every_steps=3, last_step=6, synchronous=True, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
             assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
@@ -180,7 +180,7 @@ def test_a_resume_at_the_last_step_evaluates_it_when_its_checkpoint_has_no_resul
     def run(resume):
         trainer = make_trainer(config(tmp_path, steps=6), data)
         evaluator = LateEvaluator(last_step=6)
-        StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data,
+        StepEvaluatorHook(lambda: evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data,
                           history=trainer.train_log.history, log=lambda m: None).register(trainer)
         if resume:
             assert restore_latest(trainer.checkpoint, trainer.checkpoint_rotation, log=lambda m: None) is not None
@@ -215,7 +215,7 @@ def test_the_last_asynchronous_evaluation_is_waited_for_however_long_it_takes(tm
     data = synthetic_dataset()
     trainer = make_trainer(config(tmp_path, steps=6), data)
     evaluator, messages = SlowEvaluator(last_step=6), []
-    StepEvaluatorHook(evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data, history=trainer.train_log.history,
+    StepEvaluatorHook(lambda: evaluator, every_steps=3, last_step=6, synchronous=False, dataset=data, history=trainer.train_log.history,
                       log=messages.append, wait_at_end_timeout=0.01).register(trainer)
     trainer.train()
     assert evaluator.steps == [3, 6] and evaluator.late == 1  # no second evaluation of step 6 beside the first

@@ -77,11 +77,17 @@ class StepEvaluatorHook(TrainerHookBase):
     it evaluates every ``every_steps`` steps, at the last step and at ``also_at`` (the offline phase's end), before that
     step's checkpoint. ``synchronous`` evaluations pause training; others run in the Evaluator's thread and are logged
     on arrival (so checkpoints carry no score for ``keep_best``). A run stopped by a signal or error is not evaluated at
-    its stop step. Results go to the trainer's logger (``evaluation/<metric>``, torchrl's names) and ``history["eval"]``."""
+    its stop step. Results go to the trainer's logger (``evaluation/<metric>``, torchrl's names) and ``history["eval"]``.
 
-    def __init__(self, evaluator, *, every_steps: int, last_step: int, synchronous: bool, dataset, history, log=print,
-                 also_at: tuple[int, ...] = (), wait_at_end_timeout: float = 60.0):
-        self.evaluator, self.every_steps, self.milestones = evaluator, every_steps, {last_step, *also_at}
+    Each evaluation runs on an Evaluator of its own, ``evaluator_factory()``, shut down when the next one starts: its
+    environment and noise start from their seed, so a step's score depends on its weights alone, as a resumed run needs
+    (one Evaluator carries its environment's RNG from one evaluation to the next, and a resume would start it again;
+    torchrl's ``Evaluator.state_dict`` holds its step counter only)."""
+
+    def __init__(self, evaluator_factory, *, every_steps: int, last_step: int, synchronous: bool, dataset, history,
+                 log=print, also_at: tuple[int, ...] = (), wait_at_end_timeout: float = 60.0):
+        self.evaluator_factory, self.evaluator = evaluator_factory, None  # the evaluation in flight's, or the last one's
+        self.every_steps, self.milestones = every_steps, {last_step, *also_at}
         self.synchronous, self.dataset, self.history, self.log = synchronous, dataset, history, log
         self.wait_at_end_timeout = wait_at_end_timeout
         self.next_due, self.last_triggered, self.last_completed = every_steps, None, None
@@ -102,8 +108,14 @@ class StepEvaluatorHook(TrainerHookBase):
         self.history["eval"].append(row)
         self.log(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k != "step"))
 
+    def fresh_evaluator(self):
+        if self.evaluator is not None:
+            self.evaluator.shutdown()
+        self.evaluator = self.evaluator_factory()
+        return self.evaluator
+
     def poll(self) -> None:
-        while (result := self.evaluator.poll()) is not None:
+        while self.evaluator is not None and (result := self.evaluator.poll()) is not None:
             self.log_result(result)
 
     @property
@@ -114,17 +126,17 @@ class StepEvaluatorHook(TrainerHookBase):
 
     def evaluate_now(self, step: int) -> None:
         self.last_triggered = step
-        self.log_result(self.evaluator.evaluate(self.weights(), step=step))
+        self.log_result(self.fresh_evaluator().evaluate(self.weights(), step=step))
 
     def schedule(self) -> None:
         self.poll()
         step = self.trainer.completed_steps
         due = step >= self.next_due or (step in self.milestones and self.last_triggered != step)
-        if not due or self.evaluator.pending or self.awaiting:
+        if not due or self.awaiting or (self.evaluator is not None and self.evaluator.pending):
             return
         if self.synchronous:
             self.evaluate_now(step)
-        elif self.evaluator.trigger_eval(self.weights(), step=step):
+        elif self.fresh_evaluator().trigger_eval(self.weights(), step=step):
             self.last_triggered = step
 
     def setup(self) -> None:
@@ -148,7 +160,8 @@ class StepEvaluatorHook(TrainerHookBase):
                 if self.last_triggered != self.trainer.completed_steps:  # skipped while another one ran
                     self.evaluate_now(self.trainer.completed_steps)
         finally:
-            self.evaluator.shutdown()
+            if self.evaluator is not None:
+                self.evaluator.shutdown()
 
     def state_dict(self):
         return {"next_due_step": self.next_due, "last_completed_step": self.last_completed}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -251,9 +252,9 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> PQLTr
     train_log = TrainLog(interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
     evaluation = None
     if cfg.eval.episodes:
-        evaluator = make_evaluator(dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed)
         evaluation = StepEvaluatorHook(
-            evaluator, every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
+            functools.partial(make_evaluator, dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed),
+            every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
     # The checkpoint's "replay_buffer" is the online transitions only (MixedReplayBuffer.state_dict).
