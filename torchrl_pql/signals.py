@@ -24,8 +24,10 @@ class StopOnSignal(_StopOnSignal):
     """torchrl's ``StopOnSignal`` (the first signal requests a stop at the next loop boundary, a second one interrupts
     at once), except that a signal within ``copy_window_s`` of the first is taken as a copy of it. A signal to a local
     sweep's process group reaches a run more than once within milliseconds: directly, and through submitit's local
-    controller, which forwards a SIGTERM and answers a SIGINT with one of its own. torchrl would take a copy as
-    "interrupt now" and lose the checkpoint the first signal asked for; who means "now" signals again after the window.
+    controller, which forwards a SIGTERM and answers a SIGINT with one of its own, and a SIGTERM the sweep forwards
+    reaches it once more through the controller, more than a second after the first on a loaded 2-core machine (hence
+    5 s). torchrl would take a copy as "interrupt now" and lose the checkpoint the first signal asked for; who means
+    "now" signals again after the window.
     Only SIGINT and SIGTERM (a person's, or a scheduler's last word) ever mean "now": another stop signal, such as a
     scheduler's pre-emption warning that may follow a SIGTERM seconds later, only adds its name to :attr:`received`.
 
@@ -33,7 +35,7 @@ class StopOnSignal(_StopOnSignal):
     been asked for: a signal while a run's data loaded stops its training before its first step, not at its end.
     """
 
-    def __init__(self, signals=STOP_SIGNALS, *, on_request=None, copy_window_s: float = 1.0) -> None:
+    def __init__(self, signals=STOP_SIGNALS, *, on_request=None, copy_window_s: float = 5.0) -> None:
         super().__init__(signals, on_request=on_request)
         self.copy_window_s = copy_window_s
         self.first_at: float | None = None
