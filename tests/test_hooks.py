@@ -52,6 +52,12 @@ def test_evaluations_are_scheduled_by_gradient_step_where_torchrls_hook_never_ru
     assert [int(row.split(",")[0]) for row in logged] == [2, 4, 6, 7]  # torchrl's evaluation/<metric> names
 
 
+def test_the_evaluation_hook_takes_a_factory_and_names_an_evaluator_given_instead(tmp_path):
+    data = synthetic_dataset()
+    with pytest.raises(TypeError, match="makes an Evaluator .one per evaluation., got CountingEvaluator"):
+        StepEvaluatorHook(CountingEvaluator(), every_steps=2, last_step=4, synchronous=True, dataset=data, history={"eval": []})
+
+
 def test_keep_best_keeps_the_best_evaluated_checkpoint(tmp_path):
     from torchrl.checkpoint import CheckpointRotation
 

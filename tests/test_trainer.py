@@ -64,31 +64,37 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert all(torch.equal(final_a[k], final_b[k]) for k in final_a)
 
 
-
-def test_a_resumed_runs_evaluations_are_the_uninterrupted_runs(tmp_path, monkeypatch):
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_a_resumed_runs_evaluations_are_the_uninterrupted_runs(tmp_path, monkeypatch, mode):
     # One Evaluator for the whole run carried its environment's and noise's RNG from one evaluation to the next, and a
     # resume started them again: the same weights scored otherwise after a resume. Each evaluation now starts from the
     # run's seed, so its episodes depend on the weights alone.
     from helpers import create_minari_dataset
 
     from torchrl_pql.data.minari import load_minari
+    from torchrl_pql.evaluate import evaluate
+    from torchrl_pql.trainer import build_loss
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
     create_minari_dataset(tmp_path / "datasets", "pqltest/pendulum/eval-v0", episodes=2, steps=30)
     pendulum = load_minari("pqltest/pendulum/eval-v0", root=tmp_path / "torchrl", download=False)
-    every = {"eval.episodes": 2, "eval.interval": 2, "trainer.checkpoint_interval": 2}
+    every = {"eval.episodes": 2, "eval.interval": 2, "trainer.checkpoint_interval": 2, "eval.mode": mode}
     full = train(config(tmp_path / "full", steps=6, **every), pendulum)
     train(config(tmp_path / "split", steps=4, **every), pendulum)
     resumed = train(config(tmp_path / "split", steps=6, **every), pendulum, resume=True)
-    assert [r["step"] for r in resumed["eval"]] == [2, 4, 6]
-    assert resumed["eval"] == full["eval"]
-    assert len({r["return"] for r in full["eval"]}) == 3  # the returns tell the evaluations apart
-    from torchrl_pql.evaluate import evaluate
-    from torchrl_pql.trainer import build_loss
-
+    if mode == "sync":
+        assert [r["step"] for r in resumed["eval"]] == [2, 4, 6]
+        assert resumed["eval"] == full["eval"]
+        assert len({r["return"] for r in full["eval"]}) == 3  # the returns tell the evaluations apart
+    else:  # an evaluation still running when the next falls due skips that one: compare the steps both evaluated
+        rows = [{r["step"]: r for r in run["eval"]} for run in (full, resumed)]
+        common = rows[0].keys() & rows[1].keys()
+        assert 6 in common and all(rows[0][step] == rows[1][step] for step in common)
     loss = build_loss(config(tmp_path / "full", steps=6, **every), pendulum)  # the last step's weights score as logged
     restore_latest(Checkpoint(loss_module=loss), BestCheckpointRotation(tmp_path / "full" / CHECKPOINTS, keep_last=2))
     assert evaluate(loss.actor_network, pendulum, episodes=2, seed=0)["return"] == full["eval"][-1]["return"]
+
+
 def test_corrupt_checkpoint_falls_back_to_the_previous(tmp_path):
     data = synthetic_dataset()
     train(config(tmp_path, steps=20), data)

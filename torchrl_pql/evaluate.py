@@ -129,15 +129,18 @@ def _success(trajectories: TensorDictBase) -> dict[str, float]:
     return {"success": 100.0 * flags[torch.arange(mask.shape[0]), last].float().mean().item()}
 
 
-def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0, on_episode_end=None) -> Evaluator:
+def make_evaluator(dataset: OfflineDataset, actor_network, *, episodes: int, seed: int = 0, on_episode_end=None,
+                   max_steps: int | None = None) -> Evaluator:
     """A torchrl Evaluator of the one-step policy on the dataset's environment.
 
     It holds its own copy of the policy; :meth:`Evaluator.evaluate` and :meth:`~Evaluator.trigger_eval` load the weights
     they are given into it. Metrics: ``eval/reward`` (mean return), ``eval/episode_length``, and ``eval/success``
-    (OGBench, %) or ``eval/normalized_score`` (D4RL reference returns), see :func:`scores`.
+    (OGBench, %) or ``eval/normalized_score`` (D4RL reference returns), see :func:`scores`. ``max_steps``: the episode
+    step limit, read from an environment built for it if not given.
     """
-    env, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
-    env.close()
+    if max_steps is None:
+        env, max_steps = make_torchrl_env(dataset)  # the step limit, from the env spec
+        env.close()
     return Evaluator(
         lambda: make_torchrl_env(dataset, seed=seed,
                                  wrappers=[functools.partial(EpisodeEnd, callback=on_episode_end)] if on_episode_end else ())[0],

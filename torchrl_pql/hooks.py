@@ -79,14 +79,18 @@ class StepEvaluatorHook(TrainerHookBase):
     on arrival (so checkpoints carry no score for ``keep_best``). A run stopped by a signal or error is not evaluated at
     its stop step. Results go to the trainer's logger (``evaluation/<metric>``, torchrl's names) and ``history["eval"]``.
 
-    Each evaluation runs on an Evaluator of its own, ``evaluator_factory()``, shut down when the next one starts: its
-    environment and noise start from their seed, so a step's score depends on its weights alone, as a resumed run needs
-    (one Evaluator carries its environment's RNG from one evaluation to the next, and a resume would start it again;
-    torchrl's ``Evaluator.state_dict`` holds its step counter only)."""
+    Each evaluation runs on an Evaluator of its own, ``evaluator_factory()``, shut down once its result is logged: its
+    environment and noise start from their seed, so every evaluation of a run plays the same initial states and noise,
+    and a step's score depends on its weights alone, as a resumed run needs (one Evaluator carries its environment's RNG
+    from one evaluation to the next, and a resume would start it again; torchrl's ``Evaluator.state_dict`` holds its
+    step counter only)."""
 
     def __init__(self, evaluator_factory, *, every_steps: int, last_step: int, synchronous: bool, dataset, history,
                  log=print, also_at: tuple[int, ...] = (), wait_at_end_timeout: float = 60.0):
-        self.evaluator_factory, self.evaluator = evaluator_factory, None  # the evaluation in flight's, or the last one's
+        if not callable(evaluator_factory):
+            raise TypeError(f"StepEvaluatorHook takes a function that makes an Evaluator (one per evaluation), "
+                            f"got {type(evaluator_factory).__name__}")
+        self.evaluator_factory, self.evaluator = evaluator_factory, None  # the evaluation in flight's
         self.every_steps, self.milestones = every_steps, {last_step, *also_at}
         self.synchronous, self.dataset, self.history, self.log = synchronous, dataset, history, log
         self.wait_at_end_timeout = wait_at_end_timeout
@@ -108,15 +112,23 @@ class StepEvaluatorHook(TrainerHookBase):
         self.history["eval"].append(row)
         self.log(f"step {step}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k != "step"))
 
-    def fresh_evaluator(self):
-        if self.evaluator is not None:
-            self.evaluator.shutdown()
+    def start_evaluator(self):
+        self.close_evaluator()
         self.evaluator = self.evaluator_factory()
         return self.evaluator
 
+    def close_evaluator(self) -> None:
+        evaluator, self.evaluator = self.evaluator, None
+        if evaluator is not None:
+            evaluator.shutdown()
+
+    def log_and_close(self, result) -> None:
+        self.close_evaluator()  # its one evaluation is done
+        self.log_result(result)
+
     def poll(self) -> None:
-        while self.evaluator is not None and (result := self.evaluator.poll()) is not None:
-            self.log_result(result)
+        if self.evaluator is not None and (result := self.evaluator.poll()) is not None:
+            self.log_and_close(result)
 
     @property
     def awaiting(self) -> bool:
@@ -126,7 +138,11 @@ class StepEvaluatorHook(TrainerHookBase):
 
     def evaluate_now(self, step: int) -> None:
         self.last_triggered = step
-        self.log_result(self.fresh_evaluator().evaluate(self.weights(), step=step))
+        try:
+            result = self.start_evaluator().evaluate(self.weights(), step=step)
+        finally:
+            self.close_evaluator()
+        self.log_result(result)
 
     def schedule(self) -> None:
         self.poll()
@@ -136,7 +152,7 @@ class StepEvaluatorHook(TrainerHookBase):
             return
         if self.synchronous:
             self.evaluate_now(step)
-        elif self.fresh_evaluator().trigger_eval(self.weights(), step=step):
+        elif self.start_evaluator().trigger_eval(self.weights(), step=step):
             self.last_triggered = step
 
     def setup(self) -> None:
@@ -152,7 +168,7 @@ class StepEvaluatorHook(TrainerHookBase):
                 while self.awaiting:  # an evaluation still running: its result, however long it takes
                     result = self.evaluator.wait(timeout=self.wait_at_end_timeout)
                     if result is not None:
-                        self.log_result(result)
+                        self.log_and_close(result)
                     elif not self.evaluator.pending:
                         break  # nothing runs any more, and no result came
                     else:
@@ -160,8 +176,7 @@ class StepEvaluatorHook(TrainerHookBase):
                 if self.last_triggered != self.trainer.completed_steps:  # skipped while another one ran
                     self.evaluate_now(self.trainer.completed_steps)
         finally:
-            if self.evaluator is not None:
-                self.evaluator.shutdown()
+            self.close_evaluator()
 
     def state_dict(self):
         return {"next_due_step": self.next_due, "last_completed_step": self.last_completed}

@@ -85,7 +85,7 @@ class PQLTrainer(OfflineToOnlineTrainer):
       public ``stop_reason``);
     - ``stop_on_signal`` takes any second signal as "interrupt now", even the copy of the first that a signal to a local
       sweep's process group brings: :meth:`stop_on_signal` uses :class:`~torchrl_pql.signals.StopOnSignal`, which takes
-      a signal within a second of the first as a copy (upstream: a window in ``StopOnSignal``).
+      a signal within 5 s of the first as a copy (upstream: a window in ``StopOnSignal``).
     """
 
     def __init__(self, *, update: Update, train_log: TrainLog, evaluation: StepEvaluatorHook | None = None,
@@ -252,8 +252,11 @@ def make_trainer(cfg: PQLConfig, dataset: OfflineDataset, *, log=print) -> PQLTr
     train_log = TrainLog(interval=cfg.logger.interval, total=total, progress=cfg.logger.progress, logger=logger)
     evaluation = None
     if cfg.eval.episodes:
+        env, max_steps = make_torchrl_env(dataset)  # the episode step limit, read once (each evaluation builds its env)
+        env.close()
         evaluation = StepEvaluatorHook(
-            functools.partial(make_evaluator, dataset, loss.actor_network, episodes=cfg.eval.episodes, seed=cfg.trainer.seed),
+            functools.partial(make_evaluator, dataset, loss.actor_network, episodes=cfg.eval.episodes,
+                              seed=cfg.trainer.seed, max_steps=max_steps),
             every_steps=cfg.eval.interval, last_step=total, also_at=(cfg.trainer.steps,) if online else (),
             synchronous=cfg.eval.mode == "sync", dataset=dataset, history=train_log.history, log=log,
         )
